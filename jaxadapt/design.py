@@ -1,0 +1,132 @@
+"""Design helpers: observer gain, observer-form truth, matching gain, SPR pair, certificate."""
+
+import jax.numpy as jnp
+
+from ._types import Array, Float, Scalar
+from .plants import TwoLinkArm
+
+
+def _blocks(C: Float[Array, "m n"]) -> list[int]:
+    """Start indices of the per-output blocks when C = [e_{b_1}, ..., e_{b_m}]^T with
+    b_1 = 0 < b_2 < ... (block observable form); raise otherwise."""
+    import numpy as np
+
+    C = np.asarray(C)
+    m, n = C.shape
+    starts = []
+    for i in range(m):
+        nz = np.flatnonzero(C[i])
+        if len(nz) != 1 or C[i, nz[0]] != 1.0:
+            raise ValueError("poles: C must select one state per output (give G0 explicitly otherwise)")
+        starts.append(int(nz[0]))
+    if starts[0] != 0 or any(b <= a for a, b in zip(starts, starts[1:])):
+        raise ValueError("poles: C must select the first state of consecutive blocks (give G0 explicitly)")
+    return starts
+
+
+def place_observer_poles(A: Float[Array, "n n"], C: Float[Array, "m n"], poles) -> Float[Array, "n m"]:
+    """G0 with eig(A + G0 C) = poles, by Ackermann's formula on each output's block.
+
+    Output i observes the block of states from its selected index to the next
+    one; the poles are handed out to the blocks in the order given (for the arm:
+    {-3, -4} to joint 1, {-5, -6} to joint 2). G0 is block-diagonal, so each
+    joint's observer error evolves on its own: one documented choice among the
+    many G0 that give the same spectrum when m > 1. Differentiable in `poles`.
+    """
+    A, C, poles = jnp.asarray(A), jnp.asarray(C), jnp.asarray(poles)
+    n, m = A.shape[0], C.shape[0]
+    if poles.shape != (n,):
+        raise ValueError(f"poles must have {n} entries, got shape {poles.shape}")
+    starts = _blocks(C) + [n]
+    G0 = jnp.zeros((n, m), A.dtype)
+    for i in range(m):
+        a, b = starts[i], starts[i + 1]
+        Ab = A[a:b, a:b]
+        k = b - a
+        # Ackermann for the dual pair (A_b^T, e_1): g = -phi(A_b) O^{-1} e_k
+        O = jnp.stack([jnp.linalg.matrix_power(Ab, j)[0] for j in range(k)])
+        coeffs = jnp.poly(poles[a:b]).real if k > 0 else jnp.ones(1)
+        phi = sum(c * jnp.linalg.matrix_power(Ab, k - j) for j, c in enumerate(coeffs))
+        g = -phi @ jnp.linalg.solve(O, jnp.eye(k)[:, -1])
+        G0 = G0.at[a:b, i].set(g)
+    return G0
+
+
+def to_observer_form(A_p, B_p, C_p, A, C) -> tuple[Float[Array, "n m"], Float[Array, "n m"], Float[Array, "n n"]]:
+    """(G, B, T) with x = T x_p turning the observable plant (A_p, B_p, C_p) into form (2):
+    T A_p T^-1 = A + G C, C_p T^-1 = C, B = T B_p. Solved as the linear system
+    T A_p - A T - G C_p = 0, C T = C_p (unique for observable pairs of equal indices)."""
+    A_p, B_p, C_p, A, C = map(jnp.asarray, (A_p, B_p, C_p, A, C))
+    n, m = A.shape[0], C.shape[0]
+    eye = jnp.eye(n)
+    # unknowns: vec(T) (column-stacked, n^2) then vec(G) (nm)
+    rows_dyn = jnp.concatenate([jnp.kron(A_p.T, eye) - jnp.kron(eye, A), -jnp.kron(C_p.T, eye)], axis=1)
+    rows_out = jnp.concatenate([jnp.kron(eye, C), jnp.zeros((m * n, n * m))], axis=1)
+    lhs = jnp.concatenate([rows_dyn, rows_out])
+    rhs = jnp.concatenate([jnp.zeros(n * n), C_p.T.reshape(-1)])
+    sol = jnp.linalg.lstsq(lhs, rhs)[0]
+    T = sol[: n * n].reshape(n, n).T
+    G = sol[n * n :].reshape(m, n).T
+    return G, T @ B_p, T
+
+
+def arm_truth(arm: TwoLinkArm, A, C):
+    """The arm's true (G, B, T) in the observer's coordinates (linearised at q = 0)."""
+    return to_observer_form(*arm.linearisation(), A, C)
+
+
+def arm_reference_model(T: Float[Array, "4 4"], poles) -> Float[Array, "4 4"]:
+    """A_m that makes each joint obey q'' = -kp q - kd q' with the given poles
+    (joint 1: poles[0:2], joint 2: poles[2:4]), written in the observer's
+    coordinates x = T (q, q'). Matchable for every arm: rows of A + G C that B
+    cannot reach are kept automatically."""
+    poles = jnp.asarray(poles)
+    kp = jnp.stack([poles[0] * poles[1], poles[2] * poles[3]]).real
+    kd = -jnp.stack([poles[0] + poles[1], poles[2] + poles[3]]).real
+    zero, eye = jnp.zeros((2, 2)), jnp.eye(2)
+    A_cl = jnp.block([[zero, eye], [-jnp.diag(kp), -jnp.diag(kd)]])
+    return T @ A_cl @ jnp.linalg.inv(T)
+
+
+def matching_gain(A, C, G, B, A_m) -> tuple[Float[Array, "m n"], Scalar]:
+    """K* = B^+ (A_m - A - G C) of (11) and the residual ||A + G C + B K* - A_m||_F."""
+    target = jnp.asarray(A_m) - jnp.asarray(A) - jnp.asarray(G) @ jnp.asarray(C)
+    K = jnp.linalg.pinv(B) @ target
+    return K, jnp.linalg.norm(B @ K - target)
+
+
+def solve_lyapunov(A: Float[Array, "n n"], Q: Float[Array, "n n"]) -> Float[Array, "n n"]:
+    """P with A^T P + P A = -Q (Kronecker solve; fine for small n, differentiable)."""
+    n = A.shape[0]
+    eye = jnp.eye(n)
+    lhs = jnp.kron(eye, A.T) + jnp.kron(A.T, eye)
+    P = jnp.linalg.solve(lhs, -Q.T.reshape(-1)).reshape(n, n).T
+    return 0.5 * (P + P.T)
+
+
+def spr_pair(A_m, C, Q) -> tuple[Float[Array, "n n"], Float[Array, "n m"], Scalar]:
+    """The SPR construction of (16): P from A_m^T P + P A_m = -Q, D = P^-1 C^T,
+    and the supremum of admissible mu, lambda_min(P^-1/2 Q P^-1/2) / 2."""
+    A_m, C, Q = map(jnp.asarray, (A_m, C, Q))
+    P = solve_lyapunov(A_m, Q)
+    D = jnp.linalg.solve(P, C.T)
+    L = jnp.linalg.cholesky(P)  # P = L L^T; L^-1 Q L^-T has the spectrum of P^-1/2 Q P^-1/2
+    Li = jnp.linalg.inv(L)
+    mu_sup = 0.5 * jnp.linalg.eigvalsh(Li @ Q @ Li.T)[0]
+    return P, D, mu_sup
+
+
+def certificate_margin(P, mu, C, sigma0, Yi: Float[Array, "n n n"], B_hat, K) -> Scalar:
+    """Theorem 3's sufficient condition (35) along a trajectory (B_d := B_hat_d):
+
+    mu lambda_min(P) - ||P Y B_d B_d^T Y^T C^T C|| - sigma0 ||P Y B_d k|| ||C||,
+
+    with Y B_d = [Y_1 B_hat, ..., Y_n B_hat] and Y B_d k = sum_i Y_i B_hat K[:, i].
+    Positive means the certificate holds at that instant."""
+    YB = jnp.einsum("ijk,kl->jil", Yi, B_hat).reshape(Yi.shape[1], -1)  # n x (n m)
+    YBk = jnp.einsum("ijk,ki->j", Yi, B_hat @ K)
+    lam = jnp.linalg.eigvalsh(P)[0]
+    first = jnp.linalg.norm(P @ YB @ YB.T @ C.T @ C, ord=2)
+    second = sigma0 * jnp.linalg.norm(P @ YBk) * jnp.linalg.norm(C, ord=2)
+    return mu * lam - first - second
+

@@ -1,0 +1,47 @@
+"""The adaptive observer of method.md (4), (7), (8)."""
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from ._types import Array, Float, Scalar
+from .filters import FilterBank
+
+
+class AdaptiveObserver(eqx.Module):
+    """Estimates x, B and G of form (2) from u and y.
+
+    x_hat' = A0 x_hat + (G_hat - G0) y + B_hat u + v,   A0 = A + G0 C     (4)
+    X_j'   = A0 X_j + w_j I,   w = [u; y]                                  (8)
+    theta' = -gamma X^T C^T e1,   theta = vec([B_hat, G_hat])              (7)
+    v      = X theta'
+
+    X theta is evaluated as sum_j X_j theta_j (theta_j a column of [B_hat, G_hat]);
+    the dense n x 2mn product is never formed.
+    """
+
+    A: Float[Array, "n n"]
+    C: Float[Array, "m n"]
+    G0: Float[Array, "n m"]
+    gamma: Scalar
+    filters: FilterBank
+
+    def __init__(self, A, C, G0, gamma=1.0, realisation: str = "full"):
+        self.A, self.C, self.G0 = jnp.asarray(A), jnp.asarray(C), jnp.asarray(G0)
+        self.gamma = jnp.asarray(gamma)
+        self.filters = FilterBank(self.A + self.G0 @ self.C, realisation)
+
+    @property
+    def A0(self) -> Float[Array, "n n"]:
+        return self.filters.A
+
+    def derivatives(self, x_hat, B_hat, G_hat, X, u, y):
+        """(x_hat', B_hat', G_hat', X') for the filter state X of the bank."""
+        m = y.shape[0]
+        Xj = self.filters.matrices(X)  # (2m, n, n)
+        e1 = self.C @ x_hat - y
+        grad = jnp.einsum("jkn,k->nj", Xj, self.C.T @ e1)  # column j is X_j^T C^T e1
+        theta_dot = -self.gamma * grad  # (n, 2m) = [B_hat', G_hat']
+        v = jnp.einsum("jnk,kj->n", Xj, theta_dot)  # sum_j X_j theta_j'
+        x_hat_dot = self.A0 @ x_hat + (G_hat - self.G0) @ y + B_hat @ u + v
+        X_dot = self.filters.derivative(X, jnp.concatenate([u, y]))
+        return x_hat_dot, theta_dot[:, :m], theta_dot[:, m:], X_dot

@@ -1,0 +1,58 @@
+"""Figures in the style of the paper's Figures 3-9."""
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _valid(result):
+    keep = np.asarray(result.rollout.valid)
+    return np.asarray(result.rollout.ts)[keep], keep
+
+
+def _save(fig, path):
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def angles(result, scenario, title, path):
+    t, keep = _valid(result)
+    y = result.signals["y"][keep]
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for i in range(y.shape[1]):
+        ax.plot(t, y[:, i], label=f"$q_{i + 1}$")
+    ax.axhline(0, color="k", lw=0.5)
+    ax.set(xlabel="time (s)", ylabel="joint angle (rad)", title=f"Joint angles: {title}")
+    ax.legend()
+    _save(fig, path)
+
+
+def torques(result, scenario, title, path):
+    t, keep = _valid(result)
+    u = result.signals["u"][keep]
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for i in range(u.shape[1]):
+        ax.plot(t, u[:, i], label=rf"$\tau_{i + 1}$")
+    ax.set(xlabel="time (s)", ylabel="torque (N m)", title=f"Joint torques: {title}")
+    ax.legend()
+    _save(fig, path)
+
+
+def parameters_gains(result, scenario, title, path):
+    t, keep = _valid(result)
+    st = result.rollout.states
+    fig, axes = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
+    for ax, name, x in zip(axes, ("B_hat", "G_hat", "K"), (st.B_hat, st.G_hat, st.K)):
+        x = np.asarray(x)[keep].reshape(len(t), -1)
+        nz = np.any(np.abs(x) > 1e-12, axis=0)
+        ax.plot(t, x[:, nz], lw=1)
+        ax.set(ylabel={"B_hat": r"$\hat B$ entries", "G_hat": r"$\hat G$ entries", "K": "$K$ entries"}[name])
+    axes[0].set_title(f"Estimates and gains: {title}")
+    axes[-1].set_xlabel("time (s)")
+    _save(fig, path)
+
+
+FIGURES = {"angles": angles, "torques": torques, "parameters_gains": parameters_gains}

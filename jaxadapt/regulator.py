@@ -1,0 +1,57 @@
+"""The adaptive regulator of method.md (12), (15), (31), (32)."""
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from ._types import Array, Float, Scalar
+from .filters import FilterBank
+
+SWITCHES = ("hard", "continuous")
+
+
+class AdaptiveRegulator(eqx.Module):
+    """u = K x_hat with K adapted on the plant output y.
+
+    Y_i'      = A_m Y_i + x_hat_i I                                  (15)
+    K[:, i]'  = -gamma B_hat^T Y_i^T C^T y - sigma K[:, i]          (31)
+    sigma     = sigma0 ||y|| s(||k||)                                (32)
+
+    with s = 1[||k|| >= K0] (`switch="hard"`, as printed) or
+    s = clip(||k|| / K0 - 1, 0, 1) (`switch="continuous"`, differentiable in K0).
+    I_n (x) B_hat of (30) is never formed.
+    """
+
+    A_m: Float[Array, "n n"]
+    C: Float[Array, "m n"]
+    gamma: Scalar
+    sigma0: Scalar
+    K0: Scalar
+    filters: FilterBank
+    switch: str = eqx.field(static=True)
+
+    def __init__(self, A_m, C, gamma=1.0, sigma0=0.1, K0=100.0, switch="continuous", realisation="full"):
+        if switch not in SWITCHES:
+            raise ValueError(f"switch must be one of {SWITCHES}, got {switch!r}")
+        self.A_m, self.C = jnp.asarray(A_m), jnp.asarray(C)
+        self.gamma, self.sigma0, self.K0 = map(jnp.asarray, (gamma, sigma0, K0))
+        self.switch = switch
+        self.filters = FilterBank(self.A_m, realisation)
+
+    def control(self, K: Float[Array, "m n"], x_hat: Float[Array, " n"]) -> Float[Array, " m"]:
+        return K @ x_hat  # (12)
+
+    def sigma(self, K: Float[Array, "m n"], y: Float[Array, " m"]) -> Scalar:
+        """The switched sigma of (32)."""
+        k_norm = jnp.sqrt(jnp.sum(K**2))
+        if self.switch == "hard":
+            on = (k_norm >= self.K0).astype(K.dtype)
+        else:
+            on = jnp.clip(k_norm / self.K0 - 1, 0.0, 1.0)
+        return self.sigma0 * jnp.sqrt(jnp.sum(y**2)) * on
+
+    def derivatives(self, K, Y, x_hat, B_hat, y):
+        """(K', Y') for the filter state Y of the bank."""
+        Yi = self.filters.matrices(Y)  # (n, n, n)
+        grad = B_hat.T @ jnp.einsum("ikn,k->ni", Yi, self.C.T @ y)  # column i: B_hat^T Y_i^T C^T y
+        K_dot = -self.gamma * grad - self.sigma(K, y) * K
+        return K_dot, self.filters.derivative(Y, x_hat)

@@ -1,0 +1,76 @@
+"""Running one scenario: integrate, summarise, save."""
+
+import os
+import tempfile
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import numpy as np
+
+from .metrics import certificate_margins, signals, summarise
+from .scenario import Scenario
+from .setup import initial_state, make_loop
+from .simulate import Rollout, simulate, status_name
+
+
+@eqx.filter_jit
+def _solve(plant, design, initial, ts, integrator, truth):
+    loop = make_loop(plant, design)
+    rollout = simulate(loop, initial_state(loop, initial), ts, integrator)
+    return rollout, signals(loop, rollout), certificate_margins(loop, design, rollout), summarise(loop, design, rollout, truth)
+
+
+class Result(eqx.Module):
+    """One scenario's rollout, its signals and its summary (numpy, host side)."""
+
+    rollout: Rollout
+    signals: dict
+    margin: np.ndarray
+    summary: dict
+
+
+def run(scenario: Scenario) -> Result:
+    """Simulate a scenario on its own settings."""
+    rollout, sig, margin, summary = _solve(
+        scenario.plant, scenario.design, scenario.initial, scenario.ts, scenario.integrator, scenario.truth
+    )
+    summary = {k: v.item() for k, v in jax.device_get(summary).items()}
+    summary["status"] = status_name(summary["status"])
+    return Result(jax.device_get(rollout), jax.device_get(sig), np.asarray(margin), summary)
+
+
+def atomic_write(path, write):
+    """Call write(tmp_path) then rename onto `path`: a reader never sees half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_npz(path, result: Result, loop_matrices) -> None:
+    """RUN.npz: the valid part of the trajectory (an early stop truncates it)."""
+    r, s = result.rollout, result.signals
+    keep = np.asarray(r.valid)
+    data = {
+        "t": np.asarray(r.ts)[keep],
+        "y": s["y"][keep],
+        "u": s["u"][keep],
+        "e1": s["e1"][keep],
+        "x_hat": r.states.x_hat[keep],
+        "B_hat": r.states.B_hat[keep],
+        "G_hat": r.states.G_hat[keep],
+        "K": r.states.K[keep],
+        "plant_state": r.states.plant[keep],
+        "certificate_margin": result.margin[keep],
+        "status": np.array(result.summary["status"]),
+        "t_final": np.array(float(r.t_final)),
+        **{k: np.asarray(v) for k, v in loop_matrices.items()},
+    }
+    atomic_write(path, lambda tmp: np.savez(tmp, **data))

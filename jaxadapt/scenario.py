@@ -1,0 +1,334 @@
+"""Scenario files (TOML): schema, documented defaults, validation, construction.
+
+Every key is listed in `SCHEMA`; unknown sections or keys, wrong shapes,
+non-finite numbers, non-positive physical constants and non-Hurwitz matrices
+raise `ScenarioError` naming the offending field (`[section] key`).
+"""
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .design import arm_reference_model, arm_truth, matching_gain, place_observer_poles, spr_pair
+from .plants import LinearPlant, TwoLinkArm
+from .regulator import SWITCHES
+from .filters import REALISATIONS
+from .setup import Design, Initial, perturb_estimates
+from .simulate import SOLVERS, Integrator, save_times
+
+PAPER_A = [[0.0, 1.0, 0.0, 0.0], [-1.0, -4.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0], [0.0, 0.0, -1.0, -4.0]]
+PAPER_C = [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]]
+PAPER_OBSERVER_POLES = [-3.0, -4.0, -5.0, -6.0]
+#: default reference model: each joint q'' = -9 q - 6 q' (double pole at -3)
+DEFAULT_REFERENCE_POLES = [-3.0, -3.0, -3.0, -3.0]
+REQUIRED = object()
+
+#: section -> key -> default (REQUIRED, None = derived, or a value)
+SCHEMA: dict[str, dict[str, Any]] = {
+    "plant": {
+        "kind": "two_link_arm",
+        "L1": 1.0, "L2": 1.0, "M1": 1.0, "M2": 1.0, "g": 9.81,
+        "q0": [math.pi / 4, -math.pi / 4], "qdot0": [0.0, 0.0],
+        "G": REQUIRED, "B": REQUIRED, "x0": None,
+    },
+    "observer": {
+        "A": PAPER_A, "C": PAPER_C, "G0": None, "poles": None, "gamma": 1.0,
+        "B_hat_init": None, "G_hat_init": None, "x_hat_init": None,
+    },
+    "controller": {
+        "A_m": None, "gamma": 1.0, "sigma0": 0.1, "K0": 300.0, "switch": "continuous",
+        "K_init": None, "Q": None, "mu": None,
+    },
+    "simulation": {
+        "t1": 20.0, "save_dt": 0.01, "rtol": 1e-8, "atol": 1e-10, "solver": "tsit5",
+        "dt": None, "max_steps": 200_000, "y_max": None, "state_max": 1e6, "realisation": "full",
+    },
+    "random_init": {"seed": 0, "spread_B_hat": 0.0, "spread_G_hat": 0.0, "spread_K": 0.0},
+}
+ARM_KEYS = {"L1", "L2", "M1", "M2", "g", "q0", "qdot0"}
+LINEAR_KEYS = {"G", "B", "x0"}
+
+
+class ScenarioError(ValueError):
+    """A scenario (or sweep) file is invalid; the message names the field."""
+
+
+def _field(section, key):
+    return f"[{section}] {key}"
+
+
+def _number(value, where, *, positive=False, nonnegative=False, integer=False):
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ScenarioError(f"{where}: expected a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ScenarioError(f"{where}: must be finite, got {value!r}")
+    if integer and int(value) != value:
+        raise ScenarioError(f"{where}: expected an integer, got {value!r}")
+    if positive and value <= 0:
+        raise ScenarioError(f"{where}: must be positive, got {value!r}")
+    if nonnegative and value < 0:
+        raise ScenarioError(f"{where}: must be non-negative, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def _array(value, where, shape):
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ScenarioError(f"{where}: expected a numeric array of shape {shape}") from None
+    if arr.shape != tuple(shape):
+        raise ScenarioError(f"{where}: expected shape {tuple(shape)}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ScenarioError(f"{where}: must be finite (found NaN or inf)")
+    return arr
+
+
+def _hurwitz(M, where):
+    worst = float(np.max(np.linalg.eigvals(M).real))
+    if worst >= 0:
+        raise ScenarioError(f"{where}: must be Hurwitz, but has an eigenvalue with real part {worst:.4g}")
+
+
+def _choice(value, where, options):
+    if value not in options:
+        raise ScenarioError(f"{where}: must be one of {list(options)}, got {value!r}")
+    return value
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """A validated scenario: `config` holds every value (defaults filled in and
+    derived matrices computed), so `to_toml(config)` reproduces it exactly."""
+
+    config: dict
+    plant: Any
+    design: Design
+    initial: Initial
+    integrator: Integrator
+    ts: np.ndarray
+    nominal: Any  # the designer's model: (G, B, T) of the nominal arm, or None
+
+    @property
+    def truth(self):
+        """The plant's true (G, B) in observer coordinates (the arm: linearised at q = 0)."""
+        if isinstance(self.plant, TwoLinkArm):
+            G, B, _ = arm_truth(self.plant, self.design.A, self.design.C)
+            return G, B
+        return self.plant.G, self.plant.B
+
+
+def load(path) -> Scenario:
+    """Read and validate a scenario file."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{path}: not valid TOML ({e})") from None
+    return from_dict(raw)
+
+
+def from_dict(raw: dict) -> Scenario:
+    """Validate a scenario given as nested dicts (the parsed TOML)."""
+    for section, values in raw.items():
+        if section not in SCHEMA:
+            raise ScenarioError(f"unknown section [{section}] (known: {', '.join(SCHEMA)})")
+        if not isinstance(values, dict):
+            raise ScenarioError(f"[{section}]: expected a table")
+        for key in values:
+            if key not in SCHEMA[section]:
+                raise ScenarioError(f"{_field(section, key)}: unknown key (known: {', '.join(SCHEMA[section])})")
+    get = lambda s, k: raw.get(s, {}).get(k, SCHEMA[s][k])  # noqa: E731
+    given = lambda s, k: k in raw.get(s, {})  # noqa: E731
+    cfg = {s: {} for s in SCHEMA}
+
+    # ---- observer's structure first: it fixes n and m
+    A = _array(get("observer", "A"), _field("observer", "A"), np.shape(get("observer", "A")))
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ScenarioError(f"{_field('observer', 'A')}: must be square, got shape {A.shape}")
+    n = A.shape[0]
+    C = np.array(get("observer", "C"), dtype=float) if np.ndim(get("observer", "C")) == 2 else None
+    if C is None or C.shape[1] != n:
+        raise ScenarioError(f"{_field('observer', 'C')}: expected shape (m, {n})")
+    C = _array(C, _field("observer", "C"), C.shape)
+    m = C.shape[0]
+    obs = np.vstack([C @ np.linalg.matrix_power(A, k) for k in range(n)])
+    if np.linalg.matrix_rank(obs) < n:
+        raise ScenarioError("[observer] C: (C, A) must be observable")
+    cfg["observer"].update(A=A, C=C)
+
+    # ---- plant
+    kind = _choice(get("plant", "kind"), _field("plant", "kind"), ("two_link_arm", "linear"))
+    cfg["plant"]["kind"] = kind
+    other = LINEAR_KEYS if kind == "two_link_arm" else ARM_KEYS
+    for key in raw.get("plant", {}):
+        if key in other:
+            raise ScenarioError(f"{_field('plant', key)}: not a key of plant kind {kind!r}")
+    if kind == "two_link_arm":
+        if (n, m) != (4, 2):
+            raise ScenarioError(f"[observer] A, C: the two-link arm needs n = 4, m = 2, got n = {n}, m = {m}")
+        p = {k: _number(get("plant", k), _field("plant", k), positive=True) for k in ("L1", "L2", "M1", "M2", "g")}
+        q0 = _array(get("plant", "q0"), _field("plant", "q0"), (2,))
+        qdot0 = _array(get("plant", "qdot0"), _field("plant", "qdot0"), (2,))
+        plant = TwoLinkArm(**p)
+        plant_state = np.concatenate([q0, qdot0])
+        nominal = arm_truth(TwoLinkArm(g=p["g"]), A, C)  # the designer's model: L = M = 1
+        cfg["plant"].update(p, q0=q0, qdot0=qdot0)
+    else:
+        for k in ("G", "B"):
+            if not given("plant", k):
+                raise ScenarioError(f"{_field('plant', k)}: required for plant kind 'linear'")
+        G = _array(get("plant", "G"), _field("plant", "G"), (n, m))
+        B = _array(get("plant", "B"), _field("plant", "B"), (n, m))
+        x0 = _array(get("plant", "x0") if given("plant", "x0") else np.zeros(n), _field("plant", "x0"), (n,))
+        plant = LinearPlant(A, C, G, B)
+        plant_state = x0
+        nominal = None
+        cfg["plant"].update(G=G, B=B, x0=x0)
+
+    # ---- observer gain and initial estimates
+    if given("observer", "G0") and given("observer", "poles"):
+        raise ScenarioError("[observer] G0, poles: give one, not both")
+    if given("observer", "G0"):
+        G0 = _array(get("observer", "G0"), _field("observer", "G0"), (n, m))
+        where_G0 = _field("observer", "G0")
+    else:
+        poles = get("observer", "poles") if given("observer", "poles") else PAPER_OBSERVER_POLES[:n]
+        poles = _array(poles, _field("observer", "poles"), (n,))
+        if np.any(poles >= 0):
+            raise ScenarioError(f"{_field('observer', 'poles')}: must be negative, got {poles.tolist()}")
+        try:
+            G0 = np.asarray(place_observer_poles(A, C, poles))
+        except ValueError as e:
+            raise ScenarioError(f"[observer] {e}") from None
+        where_G0 = _field("observer", "poles")
+    _hurwitz(A + G0 @ C, f"{where_G0}: A0 = A + G0 C")
+    cfg["observer"]["G0"] = G0
+    cfg["observer"]["gamma"] = _number(get("observer", "gamma"), _field("observer", "gamma"), nonnegative=True)
+    for key, default in (("B_hat_init", 1), ("G_hat_init", 0)):
+        if given("observer", key):
+            val = _array(get("observer", key), _field("observer", key), (n, m))
+        elif nominal is not None:
+            val = np.asarray(nominal[default])
+        else:
+            val = np.zeros((n, m))
+        cfg["observer"][key] = val
+    x_hat_init = get("observer", "x_hat_init")
+    if isinstance(x_hat_init, str):
+        _choice(x_hat_init, _field("observer", "x_hat_init"), ("at_rest",))
+        if nominal is None:
+            raise ScenarioError("[observer] x_hat_init: 'at_rest' is for the two-link arm")
+        x_hat = np.asarray(nominal[2]) @ np.concatenate([plant_state[:2], np.zeros(2)])
+    elif x_hat_init is None:
+        x_hat = np.zeros(n)
+    else:
+        x_hat = _array(x_hat_init, _field("observer", "x_hat_init"), (n,))
+    cfg["observer"]["x_hat_init"] = x_hat_init if isinstance(x_hat_init, str) else x_hat
+
+    # ---- controller
+    if given("controller", "A_m"):
+        A_m = _array(get("controller", "A_m"), _field("controller", "A_m"), (n, n))
+    elif nominal is not None:
+        A_m = np.array(arm_reference_model(nominal[2], DEFAULT_REFERENCE_POLES))
+        A_m[np.abs(A_m) < 1e-12] = 0.0
+    else:
+        raise ScenarioError("[controller] A_m: required for plant kind 'linear'")
+    _hurwitz(A_m, _field("controller", "A_m"))
+    cc = cfg["controller"]
+    cc["A_m"] = A_m
+    cc["gamma"] = _number(get("controller", "gamma"), _field("controller", "gamma"), nonnegative=True)
+    cc["sigma0"] = _number(get("controller", "sigma0"), _field("controller", "sigma0"), nonnegative=True)
+    cc["K0"] = _number(get("controller", "K0"), _field("controller", "K0"), positive=True)
+    cc["switch"] = _choice(get("controller", "switch"), _field("controller", "switch"), SWITCHES)
+    if given("controller", "K_init"):
+        K = _array(get("controller", "K_init"), _field("controller", "K_init"), (m, n))
+    elif nominal is not None:
+        K = np.asarray(matching_gain(A, C, nominal[0], nominal[1], A_m)[0])
+    else:
+        K = np.zeros((m, n))
+    cc["K_init"] = K
+    Q = _array(get("controller", "Q"), _field("controller", "Q"), (n, n)) if given("controller", "Q") else np.eye(n)
+    if not np.allclose(Q, Q.T) or np.min(np.linalg.eigvalsh(0.5 * (Q + Q.T))) <= 0:
+        raise ScenarioError(f"{_field('controller', 'Q')}: must be symmetric positive definite")
+    cc["Q"] = Q
+    _, _, mu_sup = spr_pair(A_m, C, Q)
+    mu_sup = float(mu_sup)
+    if given("controller", "mu"):
+        mu = _number(get("controller", "mu"), _field("controller", "mu"), positive=True)
+        if mu >= mu_sup:
+            raise ScenarioError(f"{_field('controller', 'mu')}: must be below lambda_min(P^-1/2 Q P^-1/2)/2 = {mu_sup:.6g}")
+    else:
+        mu = 0.9 * mu_sup
+    cc["mu"] = mu
+
+    # ---- simulation
+    sc = cfg["simulation"]
+    sim = lambda k, **kw: _number(get("simulation", k), _field("simulation", k), **kw)  # noqa: E731
+    sc["t1"] = sim("t1", positive=True)
+    sc["save_dt"] = sim("save_dt", positive=True)
+    if sc["save_dt"] > sc["t1"]:
+        raise ScenarioError(f"[simulation] save_dt: must not exceed t1 = {sc['t1']}")
+    sc["rtol"], sc["atol"] = sim("rtol", positive=True), sim("atol", positive=True)
+    sc["solver"] = _choice(get("simulation", "solver"), _field("simulation", "solver"), sorted(SOLVERS))
+    sc["dt"] = None if get("simulation", "dt") is None else sim("dt", positive=True)
+    if sc["solver"] == "rk4" and sc["dt"] is None:
+        raise ScenarioError("[simulation] dt: solver 'rk4' is fixed-step and needs dt")
+    sc["max_steps"] = sim("max_steps", positive=True, integer=True)
+    sc["y_max"] = sim("y_max", positive=True) if given("simulation", "y_max") else (math.pi if nominal is not None else 1e3)
+    sc["state_max"] = sim("state_max", positive=True)
+    sc["realisation"] = _choice(get("simulation", "realisation"), _field("simulation", "realisation"), REALISATIONS)
+
+    # ---- random initial estimates
+    rc = cfg["random_init"]
+    rc["seed"] = _number(get("random_init", "seed"), _field("random_init", "seed"), nonnegative=True, integer=True)
+    for key in ("spread_B_hat", "spread_G_hat", "spread_K"):
+        rc[key] = _number(get("random_init", key), _field("random_init", key), nonnegative=True)
+
+    design = Design(
+        A=jnp.asarray(A), C=jnp.asarray(C), G0=jnp.asarray(G0), gamma_theta=jnp.asarray(cfg["observer"]["gamma"]),
+        A_m=jnp.asarray(A_m), gamma_k=jnp.asarray(cc["gamma"]), sigma0=jnp.asarray(cc["sigma0"]),
+        K0=jnp.asarray(cc["K0"]), Q=jnp.asarray(Q), mu=jnp.asarray(mu), switch=cc["switch"],
+        realisation=sc["realisation"],
+    )
+    initial = Initial(*map(jnp.asarray, (plant_state, x_hat, cfg["observer"]["B_hat_init"], cfg["observer"]["G_hat_init"], K)))
+    if "random_init" in raw:
+        initial = perturb_estimates(jax.random.PRNGKey(rc["seed"]), initial, rc["spread_B_hat"], rc["spread_G_hat"], rc["spread_K"])
+    integrator = Integrator(
+        solver=sc["solver"], rtol=sc["rtol"], atol=sc["atol"], dt=sc["dt"], max_steps=sc["max_steps"],
+        y_max=sc["y_max"], state_max=sc["state_max"],
+    )
+    return Scenario(cfg, plant, design, initial, integrator, save_times(sc["t1"], sc["save_dt"]), nominal)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, np.ndarray | list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in (v.tolist() if isinstance(v, np.ndarray) else v)) + "]"
+    raise TypeError(f"cannot write {type(v)} to TOML")
+
+
+def to_toml(config: dict) -> str:
+    """A scenario file holding `config` (None values are left out: they are derived)."""
+    lines = []
+    for section, values in config.items():
+        items = [(k, v) for k, v in values.items() if v is not None]
+        if not items:
+            continue
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in items]
+        lines.append("")
+    return "\n".join(lines)

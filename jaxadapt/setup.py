@@ -1,0 +1,77 @@
+"""From design constants and a plant to a closed loop and its initial state."""
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._types import Array, Float, Scalar
+from .closed_loop import ClosedLoop, ClosedLoopState
+from .design import spr_pair
+from .observer import AdaptiveObserver
+from .plants import AbstractPlant
+from .regulator import AdaptiveRegulator
+
+
+class Design(eqx.Module):
+    """The designer's constants (all arrays, so they can be vmapped or differentiated).
+
+    `Q` and `mu` do not enter the simulated loop: they define the SPR pair (16)
+    and the certificate margin of Theorem 3 (method.md)."""
+
+    A: Float[Array, "n n"]
+    C: Float[Array, "m n"]
+    G0: Float[Array, "n m"]
+    gamma_theta: Scalar
+    A_m: Float[Array, "n n"]
+    gamma_k: Scalar
+    sigma0: Scalar
+    K0: Scalar
+    Q: Float[Array, "n n"]
+    mu: Scalar
+    switch: str = eqx.field(static=True, default="continuous")
+    realisation: str = eqx.field(static=True, default="full")
+
+
+class Initial(NamedTuple):
+    """Initial plant state and the controller's initial estimates."""
+
+    plant: Float[Array, " p"]
+    x_hat: Float[Array, " n"]
+    B_hat: Float[Array, "n m"]
+    G_hat: Float[Array, "n m"]
+    K: Float[Array, "m n"]
+
+
+def make_loop(plant: AbstractPlant, design: Design) -> ClosedLoop:
+    d = design
+    return ClosedLoop(
+        plant,
+        AdaptiveObserver(d.A, d.C, d.G0, d.gamma_theta, realisation=d.realisation),
+        AdaptiveRegulator(d.A_m, d.C, d.gamma_k, d.sigma0, d.K0, d.switch, realisation=d.realisation),
+    )
+
+
+def initial_state(loop: ClosedLoop, init: Initial) -> ClosedLoopState:
+    return loop.init(init.plant, init.x_hat, init.B_hat, init.G_hat, init.K)
+
+
+def perturb_estimates(key, init: Initial, spread_B_hat=0.0, spread_G_hat=0.0, spread_K=0.0) -> Initial:
+    """Random initial estimates around `init`: each entry x -> x (1 + r N(0, 1)),
+    independently, with spread r per matrix. Structural zeros stay zero."""
+    kB, kG, kK = jax.random.split(key, 3)
+
+    def scale(k, x, r):
+        return x * (1 + r * jax.random.normal(k, jnp.shape(x), jnp.result_type(x)))
+
+    return init._replace(
+        B_hat=scale(kB, init.B_hat, spread_B_hat),
+        G_hat=scale(kG, init.G_hat, spread_G_hat),
+        K=scale(kK, init.K, spread_K),
+    )
+
+
+def spr_certificate(design: Design) -> tuple[Float[Array, "n n"], Float[Array, "n m"], Scalar]:
+    """(P, D, mu_sup) of the SPR construction (16) for this design."""
+    return spr_pair(design.A_m, design.C, design.Q)

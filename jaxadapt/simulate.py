@@ -1,0 +1,157 @@
+"""Integrating the closed loop with diffrax; rollout statuses."""
+
+from collections.abc import Callable
+from typing import ClassVar
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._types import Array, Bool, Float, Int, Scalar
+from .closed_loop import ClosedLoop, ClosedLoopState
+
+STATUSES = ("ok", "diverged", "max_steps")
+OK, DIVERGED, MAX_STEPS = 0, 1, 2
+
+
+class RK4(diffrax.AbstractERK):
+    """The classical fourth-order Runge-Kutta method, for fixed-step runs."""
+
+    tableau: ClassVar[diffrax.ButcherTableau] = diffrax.ButcherTableau(
+        a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
+        b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+        b_error=np.zeros(4),
+        c=np.array([0.5, 0.5, 1.0]),
+    )
+    interpolation_cls: ClassVar[Callable] = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+
+    def order(self, terms):
+        return 4
+
+
+SOLVERS = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8, "rk4": RK4}
+
+
+class Integrator(eqx.Module):
+    """How to integrate: solver, tolerances (adaptive) or step `dt` (fixed), limits.
+
+    A rollout is stopped and marked "diverged" as soon as a state is non-finite,
+    max|y| exceeds `y_max`, or any state exceeds `state_max` in magnitude.
+    """
+
+    solver: str = eqx.field(static=True, default="tsit5")
+    rtol: float = eqx.field(static=True, default=1e-8)
+    atol: float = eqx.field(static=True, default=1e-10)
+    dt: float | None = eqx.field(static=True, default=None)
+    max_steps: int = eqx.field(static=True, default=200_000)
+    y_max: float = eqx.field(static=True, default=np.pi)
+    state_max: float = eqx.field(static=True, default=1e6)
+
+    def __check_init__(self):
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {sorted(SOLVERS)}, got {self.solver!r}")
+        if self.dt is None and self.solver == "rk4":
+            raise ValueError("solver 'rk4' has no error estimate: give a fixed step dt")
+        for name in ("rtol", "atol", "y_max", "state_max"):
+            if not (getattr(self, name) > 0 and np.isfinite(getattr(self, name))):
+                raise ValueError(f"{name} must be positive and finite, got {getattr(self, name)}")
+        if self.dt is not None and not (self.dt > 0 and np.isfinite(self.dt)):
+            raise ValueError(f"dt must be positive and finite, got {self.dt}")
+        if self.max_steps <= 0:
+            raise ValueError(f"max_steps must be positive, got {self.max_steps}")
+
+
+class Rollout(eqx.Module):
+    """A solved rollout. `states` has a leading time axis over `ts`; entries at
+    times after `t_final` (an early stop) are not data: `valid` masks them and
+    they hold zeros. `final` is the state at `t_final`."""
+
+    ts: Float[Array, " T"]
+    states: ClosedLoopState
+    valid: Bool[Array, " T"]
+    final: ClosedLoopState
+    t_final: Scalar
+    status: Int[Array, ""]
+    num_steps: Int[Array, ""]
+
+
+def diverged(loop: ClosedLoop, state: ClosedLoopState, integrator: Integrator):
+    """The divergence test of the terminating event."""
+    leaves = jax.tree_util.tree_leaves(state)
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves]))
+    big = jnp.max(jnp.stack([jnp.max(jnp.abs(x)) for x in leaves])) > integrator.state_max
+    fallen = jnp.max(jnp.abs(loop.plant.output(state.plant))) > integrator.y_max
+    return ~finite | big | fallen
+
+
+def simulate(
+    loop: ClosedLoop,
+    state0: ClosedLoopState,
+    ts: Float[Array, " T"],
+    integrator: Integrator = Integrator(),
+    *,
+    saveat_fn: Callable | None = None,
+    adjoint: diffrax.AbstractAdjoint = diffrax.RecursiveCheckpointAdjoint(),
+) -> Rollout:
+    """Integrate `loop.vector_field` from `state0` at ts[0] to ts[-1], saving at `ts`.
+
+    Pure and jittable; `jax.vmap` over `loop` and `state0` gives a batch. Never
+    raises on a bad rollout: it is reported in `status` (0 ok, 1 diverged,
+    2 max_steps). `saveat_fn(t, state, args)` saves a reduction instead of the
+    whole state (sweeps use it to keep memory small).
+    """
+    ts = jnp.asarray(ts)
+    fixed = integrator.dt is not None
+    controller = (
+        diffrax.ConstantStepSize()
+        if fixed
+        else diffrax.PIDController(rtol=integrator.rtol, atol=integrator.atol)
+    )
+    event = diffrax.Event(lambda t, y, args, **kw: diverged(loop, y, integrator))
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(loop.vector_field),
+        SOLVERS[integrator.solver](),
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=integrator.dt if fixed else None,
+        y0=state0,
+        saveat=diffrax.SaveAt(ts=ts, t1=True, fn=saveat_fn or (lambda t, y, args: y)),
+        stepsize_controller=controller,
+        event=event,
+        max_steps=integrator.max_steps,
+        adjoint=adjoint,
+        throw=False,
+    )
+    result = sol.result
+    status = jnp.where(
+        result == diffrax.RESULTS.successful,
+        OK,
+        jnp.where(result == diffrax.RESULTS.max_steps_reached, MAX_STEPS, DIVERGED),
+    )
+    # after an early stop diffrax packs the stopping state behind the last save
+    # time it reached and fills the rest with inf
+    saved_ts = jnp.where(jnp.isfinite(sol.ts), sol.ts, -jnp.inf)
+    last = jnp.argmax(saved_ts)
+    t_final = saved_ts[last]
+    valid = ts <= t_final
+    final = jax.tree_util.tree_map(lambda x: x[last], sol.ys)
+    # zero what is not data, so that masked reductions and their gradients stay finite
+    states = jax.tree_util.tree_map(
+        lambda x: jnp.where(valid.reshape((-1,) + (1,) * (x.ndim - 1)), x[:-1], 0.0), sol.ys
+    )
+    return Rollout(ts, states, valid, final, t_final, status, sol.stats["num_steps"])
+
+
+def save_times(t1: float, save_dt: float, t0: float = 0.0) -> np.ndarray:
+    """0, save_dt, ..., t1 (t1 included even when save_dt does not divide it)."""
+    n = int(np.floor((t1 - t0) / save_dt + 1e-9))
+    ts = t0 + save_dt * np.arange(n + 1)
+    if t1 - ts[-1] > 1e-9 * max(1.0, t1):
+        ts = np.append(ts, t1)
+    return ts
+
+
+def status_name(status) -> str:
+    return STATUSES[int(status)]
