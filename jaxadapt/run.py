@@ -8,7 +8,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from .metrics import certificate_margins, signals, summarise
+from .metrics import summarise_trace, trace_fn
 from .scenario import Scenario
 from .setup import initial_state, make_loop
 from .simulate import Rollout, simulate, status_name
@@ -18,7 +18,12 @@ from .simulate import Rollout, simulate, status_name
 def _solve(plant, design, initial, ts, integrator, truth):
     loop = make_loop(plant, design)
     rollout = simulate(loop, initial_state(loop, initial), ts, integrator)
-    return rollout, signals(loop, rollout), certificate_margins(loop, design, rollout), summarise(loop, design, rollout, truth)
+    f = trace_fn(loop, design)
+    trace = jax.vmap(lambda s: f(None, s))(rollout.states)
+    r = rollout
+    summary = summarise_trace(r.ts, trace, r.valid, f(None, r.final), r.status, r.t_final, r.num_steps, truth)
+    signals = {k: trace[k] for k in ("y", "u", "e1")}
+    return rollout, signals, trace["margin"], summary
 
 
 class Result(eqx.Module):
