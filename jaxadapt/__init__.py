@@ -1,7 +1,7 @@
 """jaxadapt: multivariable adaptive output-feedback regulation with an adaptive observer,
 as a differentiable JAX simulator (method.md restates the paper's equations)."""
 
-from .closed_loop import ClosedLoop as ClosedLoop, ClosedLoopState as ClosedLoopState
+from .closed_loop import ClosedLoop as ClosedLoop, ClosedLoopState as ClosedLoopState, Multisine as Multisine
 from .design import (
     arm_reference_model as arm_reference_model,
     arm_truth as arm_truth,

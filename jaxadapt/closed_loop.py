@@ -24,12 +24,28 @@ class ClosedLoopState(NamedTuple):
     Y: Float[Array, "n n ..."]
 
 
+class Multisine(eqx.Module):
+    """An external excitation r(t) = sum_k a[:, k] sin(omega_k t + phi_k), added to u
+    (persistent excitation for identification; the paper's loop has none)."""
+
+    amplitudes: Float[Array, "m k"] = eqx.field(converter=jnp.asarray)
+    frequencies: Float[Array, " k"] = eqx.field(converter=jnp.asarray)
+    phases: Float[Array, " k"] = eqx.field(converter=jnp.asarray)
+
+    def __call__(self, t) -> Float[Array, " m"]:
+        return self.amplitudes @ jnp.sin(self.frequencies * t + self.phases)
+
+
 class ClosedLoop(eqx.Module):
-    """Plant + observer (4), (7), (8) + regulator (12), (15), (31), (32)."""
+    """Plant + observer (4), (7), (8) + regulator (12), (15), (31), (32).
+
+    The plant receives u = K x_hat (+ r(t) when an `excitation` is given); the
+    observer sees that u and y."""
 
     plant: AbstractPlant
     observer: AdaptiveObserver
     regulator: AdaptiveRegulator
+    excitation: Multisine | None = None
 
     def init(self, plant_state, x_hat, B_hat, G_hat, K) -> ClosedLoopState:
         """The initial state; every filter starts at zero, as (8) and (15) require."""
@@ -47,9 +63,9 @@ class ClosedLoop(eqx.Module):
         )
 
     def vector_field(self, t, state: ClosedLoopState, args=None) -> ClosedLoopState:
-        """d/dt of the whole closed-loop state (autonomous: t is unused)."""
+        """d/dt of the whole closed-loop state."""
         y = self.plant.output(state.plant)
-        u = self.regulator.control(state.K, state.x_hat)
+        u = self.input(t, state)
         x_hat_dot, B_hat_dot, G_hat_dot, X_dot = self.observer.derivatives(
             state.x_hat, state.B_hat, state.G_hat, state.X, u, y
         )
@@ -64,7 +80,12 @@ class ClosedLoop(eqx.Module):
             Y=Y_dot,
         )
 
-    def outputs(self, state: ClosedLoopState) -> dict[str, Array]:
-        """y, u = K x_hat and e1 = C x_hat - y at one state (vmap for a trajectory)."""
+    def input(self, t, state: ClosedLoopState) -> Float[Array, " m"]:
+        u = self.regulator.control(state.K, state.x_hat)
+        return u if self.excitation is None else u + self.excitation(t)
+
+    def outputs(self, state: ClosedLoopState, t=None) -> dict[str, Array]:
+        """y, u and e1 = C x_hat - y at one state (vmap for a trajectory); `t` is
+        needed only with an excitation."""
         y = self.plant.output(state.plant)
-        return {"y": y, "u": self.regulator.control(state.K, state.x_hat), "e1": self.observer.C @ state.x_hat - y}
+        return {"y": y, "u": self.input(t, state), "e1": self.observer.C @ state.x_hat - y}

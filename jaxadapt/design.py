@@ -55,7 +55,10 @@ def place_observer_poles(A: Float[Array, "n n"], C: Float[Array, "m n"], poles) 
 def to_observer_form(A_p, B_p, C_p, A, C) -> tuple[Float[Array, "n m"], Float[Array, "n m"], Float[Array, "n n"]]:
     """(G, B, T) with x = T x_p turning the observable plant (A_p, B_p, C_p) into form (2):
     T A_p T^-1 = A + G C, C_p T^-1 = C, B = T B_p. Solved as the linear system
-    T A_p - A T - G C_p = 0, C T = C_p (unique for observable pairs of equal indices)."""
+    T A_p - A T - G C_p = 0, C T = C_p. The solution is unique when all outputs'
+    blocks have the same size (the arm: 2 and 2); otherwise the family of
+    equivalent (G, B) is not a point and the minimum-norm member is returned
+    (it has the same transfer matrix)."""
     A_p, B_p, C_p, A, C = map(jnp.asarray, (A_p, B_p, C_p, A, C))
     n, m = A.shape[0], C.shape[0]
     eye = jnp.eye(n)

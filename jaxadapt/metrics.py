@@ -27,7 +27,7 @@ def trace_fn(loop: ClosedLoop, design: Design):
     bank = loop.regulator.filters
 
     def f(t, state, args=None):
-        out = loop.outputs(state)
+        out = loop.outputs(state, t)
         out["K_norm"] = jnp.sqrt(jnp.sum(state.K**2))
         out["margin"] = certificate_margin(
             P, design.mu, design.C, design.sigma0, bank.matrices(state.Y), state.B_hat, state.K
@@ -93,6 +93,6 @@ def summarise(loop: ClosedLoop, design: Design, rollout: Rollout, truth=None) ->
     """`summarise_trace` of a rollout that saved whole states. A rollout solved with
     `saveat_fn=trace_fn(loop, design)` goes to `summarise_trace` directly."""
     f = trace_fn(loop, design)
-    trace = jax.vmap(lambda s: f(None, s))(rollout.states)
+    trace = jax.vmap(f)(rollout.ts, rollout.states)
     r = rollout
-    return summarise_trace(r.ts, trace, r.valid, f(None, r.final), r.status, r.t_final, r.num_steps, truth)
+    return summarise_trace(r.ts, trace, r.valid, f(r.t_final, r.final), r.status, r.t_final, r.num_steps, truth)

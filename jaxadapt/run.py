@@ -19,9 +19,9 @@ def _solve(plant, design, initial, ts, integrator, truth):
     loop = make_loop(plant, design)
     rollout = simulate(loop, initial_state(loop, initial), ts, integrator)
     f = trace_fn(loop, design)
-    trace = jax.vmap(lambda s: f(None, s))(rollout.states)
+    trace = jax.vmap(f)(rollout.ts, rollout.states)
     r = rollout
-    summary = summarise_trace(r.ts, trace, r.valid, f(None, r.final), r.status, r.t_final, r.num_steps, truth)
+    summary = summarise_trace(r.ts, trace, r.valid, f(r.t_final, r.final), r.status, r.t_final, r.num_steps, truth)
     signals = {k: trace[k] for k in ("y", "u", "e1")}
     return rollout, signals, trace["margin"], summary
 

@@ -32,6 +32,7 @@ class RK4(diffrax.AbstractERK):
 
 
 SOLVERS = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "dopri8": diffrax.Dopri8, "rk4": RK4}
+BATCHINGS = ("vmap", "unrolled")
 
 
 class Integrator(eqx.Module):
@@ -39,6 +40,8 @@ class Integrator(eqx.Module):
 
     A rollout is stopped and marked "diverged" as soon as a state is non-finite,
     max|y| exceeds `y_max`, or any state exceeds `state_max` in magnitude.
+    `batching="unrolled"` evaluates the vector field of a vmapped batch in the
+    unrolled batch-last form of `jaxadapt.unroll` (same results, faster on the CPU).
     """
 
     solver: str = eqx.field(static=True, default="tsit5")
@@ -48,8 +51,11 @@ class Integrator(eqx.Module):
     max_steps: int = eqx.field(static=True, default=200_000)
     y_max: float = eqx.field(static=True, default=np.pi)
     state_max: float = eqx.field(static=True, default=1e6)
+    batching: str = eqx.field(static=True, default="vmap")
 
     def __check_init__(self):
+        if self.batching not in BATCHINGS:
+            raise ValueError(f"batching must be one of {BATCHINGS}, got {self.batching!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {sorted(SOLVERS)}, got {self.solver!r}")
         if self.dt is None and self.solver == "rk4":
@@ -110,8 +116,13 @@ def simulate(
         else diffrax.PIDController(rtol=integrator.rtol, atol=integrator.atol)
     )
     event = diffrax.Event(lambda t, y, args, **kw: diverged(loop, y, integrator))
+    vector_field = loop.vector_field
+    if integrator.batching == "unrolled":
+        from .unroll import Unrolled
+
+        vector_field = Unrolled(vector_field)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(loop.vector_field),
+        diffrax.ODETerm(vector_field),
         SOLVERS[integrator.solver](),
         t0=ts[0],
         t1=ts[-1],

@@ -1,0 +1,216 @@
+"""Tunable design constants: unconstrained leaves and the maps that make them valid.
+
+Every leaf of `Tunable` is an unconstrained real array. `Tunable.design()` maps
+them to a `Design` that is valid for *any* real values, by construction, never
+by clipping:
+
+    observer poles  p_i = -s (softplus(r_i) + eps)      -> G0 by Ackermann, A0 = A + G0 C Hurwitz
+    reference poles p_i = -s (softplus(r_i) + eps)      -> A_m = arm_reference_model(T, p), Hurwitz
+    Q               = n (L L^T + eps I) / tr(L L^T + eps I),  L = tril(r)    (Q > 0, tr Q = n)
+    mu              = mu_sup(A_m, Q) (eps + (1 - 2 eps) sigmoid(r))          (0 < mu < mu_sup)
+    gamma_theta, gamma_k, sigma0, K0 = s (softplus(r) + eps)                 (positive)
+    K(0)            = K*_nominal(A_m) (.) factor + s_K r_K                    (additive offset)
+
+Each positive map carries the scale `s` of its default value, so that a raw step
+of 0.1 moves the constant by about 10 % whatever its size. Q's trace is fixed
+because the certificate margin (35) is homogeneous of degree one in Q: without
+the normalisation a certificate penalty would be "won" by shrinking Q.
+"""
+
+from collections.abc import Iterable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._types import Array, Float, Scalar
+from ..design import arm_reference_model, matching_gain, place_observer_poles, spr_pair
+from ..setup import Design
+
+#: relative floor of every positive map (keeps constants strictly valid in float64)
+EPS = 1e-6
+#: the leaves a user may train
+LEAVES = ("observer_poles", "reference_poles", "Q", "mu", "gamma_theta", "gamma_k", "sigma0", "K0", "K_offset")
+
+
+def positive(raw, scale=1.0):
+    """s (softplus(r) + eps) > 0 for every real r (s > 0)."""
+    return scale * (jax.nn.softplus(raw) + EPS)
+
+
+def inverse_positive(value, scale=1.0):
+    """The r with positive(r, scale) = value (value > scale eps)."""
+    z = np.asarray(value, dtype=float) / scale - EPS
+    if np.any(z <= 0):
+        raise ValueError(f"positive: value {value} is not above the floor {scale * EPS}")
+    return np.where(z > 30, z, np.log(np.expm1(np.minimum(z, 30))))
+
+
+def unit_interval(raw):
+    """eps + (1 - 2 eps) sigmoid(r), strictly inside (0, 1)."""
+    return EPS + (1 - 2 * EPS) * jax.nn.sigmoid(raw)
+
+
+def inverse_unit_interval(value):
+    z = (np.asarray(value, dtype=float) - EPS) / (1 - 2 * EPS)
+    if np.any((z <= 0) | (z >= 1)):
+        raise ValueError(f"unit_interval: value {value} is outside (eps, 1 - eps)")
+    return np.log(z) - np.log1p(-z)
+
+
+def spd_normalised(raw: Float[Array, "n n"]) -> Float[Array, "n n"]:
+    """n (L L^T + eps I) / tr(L L^T + eps I) with L = tril(raw): symmetric positive
+    definite with trace n for every real raw."""
+    n = raw.shape[0]
+    L = jnp.tril(raw)
+    S = L @ L.T + EPS * jnp.eye(n, dtype=raw.dtype)
+    S = 0.5 * (S + S.T)
+    return n * S / jnp.trace(S)
+
+
+def inverse_spd_normalised(Q) -> np.ndarray:
+    """A raw L with spd_normalised(L) = Q / tr(Q) * n (Q symmetric positive definite)."""
+    Q = np.asarray(Q, dtype=float)
+    n = Q.shape[0]
+    S = Q / np.trace(Q) * n  # any positive multiple of (L L^T + eps I) will do; take c = 1
+    return np.linalg.cholesky(S - EPS * np.eye(n))
+
+
+class Frame(eqx.Module):
+    """The fixed data the parametrisation needs: the observer's (A, C), the
+    nominal arm's (G, B, T) and the scales of the defaults. Never trained."""
+
+    A: Float[Array, "n n"]
+    C: Float[Array, "m n"]
+    G_nominal: Float[Array, "n m"]
+    B_nominal: Float[Array, "n m"]
+    T: Float[Array, "n n"]
+    observer_scale: Float[Array, " n"]
+    reference_scale: Float[Array, " n"]
+    scalar_scale: Float[Array, " 4"]  # gamma_theta, gamma_k, sigma0, K0
+    K_scale: Scalar
+    switch: str = eqx.field(static=True, default="continuous")
+    realisation: str = eqx.field(static=True, default="reduced")
+
+
+class Tunable(eqx.Module):
+    """The design constants as unconstrained leaves (see the module docstring).
+
+    Train a subset with `eqx.partition(tunable, filter_spec(tunable, names))`.
+    `frame` holds fixed data and is never trained."""
+
+    observer_poles: Float[Array, " n"]
+    reference_poles: Float[Array, " n"]
+    Q: Float[Array, "n n"]
+    mu: Scalar
+    gamma_theta: Scalar
+    gamma_k: Scalar
+    sigma0: Scalar
+    K0: Scalar
+    K_offset: Float[Array, "m n"]
+    frame: Frame
+
+    # ---- the valid constants
+    def observer_pole_values(self) -> Float[Array, " n"]:
+        return -positive(self.observer_poles, self.frame.observer_scale)
+
+    def reference_pole_values(self) -> Float[Array, " n"]:
+        return -positive(self.reference_poles, self.frame.reference_scale)
+
+    def scalars(self) -> dict:
+        s = self.frame.scalar_scale
+        return {
+            "gamma_theta": positive(self.gamma_theta, s[0]),
+            "gamma_k": positive(self.gamma_k, s[1]),
+            "sigma0": positive(self.sigma0, s[2]),
+            "K0": positive(self.K0, s[3]),
+        }
+
+    def G0(self) -> Float[Array, "n m"]:
+        return place_observer_poles(self.frame.A, self.frame.C, self.observer_pole_values())
+
+    def A_m(self) -> Float[Array, "n n"]:
+        return arm_reference_model(self.frame.T, self.reference_pole_values())
+
+    def Q_value(self) -> Float[Array, "n n"]:
+        return spd_normalised(self.Q)
+
+    def mu_value(self, A_m=None, Q=None) -> Scalar:
+        A_m = self.A_m() if A_m is None else A_m
+        Q = self.Q_value() if Q is None else Q
+        _, _, mu_sup = spr_pair(A_m, self.frame.C, Q)
+        return mu_sup * unit_interval(self.mu)
+
+    def design(self, switch: str | None = None) -> Design:
+        """The `Design` these leaves stand for (valid for every real leaf value)."""
+        f = self.frame
+        A_m, Q = self.A_m(), self.Q_value()
+        s = self.scalars()
+        return Design(
+            A=f.A, C=f.C, G0=self.G0(), gamma_theta=s["gamma_theta"], A_m=A_m, gamma_k=s["gamma_k"],
+            sigma0=s["sigma0"], K0=s["K0"], Q=Q, mu=self.mu_value(A_m, Q),
+            switch=f.switch if switch is None else switch, realisation=f.realisation,
+        )
+
+    def nominal_gain(self, A_m=None) -> Float[Array, "m n"]:
+        """K* of the nominal arm for this A_m (the centre of the random K(0))."""
+        f = self.frame
+        A_m = self.A_m() if A_m is None else A_m
+        return matching_gain(f.A, f.C, f.G_nominal, f.B_nominal, A_m)[0]
+
+    def initial_gain(self, factor: Float[Array, "m n"], A_m=None) -> Float[Array, "m n"]:
+        """K(0) = K*_nominal(A_m) (.) factor + s_K K_offset; `factor` holds a sample's
+        multiplicative perturbation (ones for the nominal initialisation)."""
+        return self.nominal_gain(A_m) * factor + self.frame.K_scale * self.K_offset
+
+
+def tunable_from_scenario(scenario, observer_poles, reference_poles, switch="continuous", realisation="reduced"):
+    """A `Tunable` whose design equals the scenario's (given the poles it was built from).
+
+    `observer_poles` must reproduce the scenario's G0 and `reference_poles` its A_m
+    (checked); the scalars, Q and mu are read from the scenario's design."""
+    d, (G_nom, B_nom, T) = scenario.design, scenario.nominal
+    obs = np.asarray(observer_poles, dtype=float)
+    ref = np.asarray(reference_poles, dtype=float)
+    if np.any(obs >= 0) or np.any(ref >= 0):
+        raise ValueError("observer and reference poles must be negative")
+    cfg_K = np.asarray(scenario.initial.K)
+    frame = Frame(
+        A=d.A, C=d.C, G_nominal=jnp.asarray(G_nom), B_nominal=jnp.asarray(B_nom), T=jnp.asarray(T),
+        observer_scale=jnp.asarray(np.abs(obs)), reference_scale=jnp.asarray(np.abs(ref)),
+        scalar_scale=jnp.asarray([float(d.gamma_theta), float(d.gamma_k), float(d.sigma0), float(d.K0)]),
+        K_scale=jnp.asarray(float(np.mean(np.abs(cfg_K))) if np.any(cfg_K) else 1.0),
+        switch=switch, realisation=realisation,
+    )
+    P_sup = spr_pair(d.A_m, d.C, d.Q)[2]
+    m, n = d.C.shape
+    tunable = Tunable(
+        observer_poles=jnp.asarray(inverse_positive(-obs, np.abs(obs))),
+        reference_poles=jnp.asarray(inverse_positive(-ref, np.abs(ref))),
+        Q=jnp.asarray(inverse_spd_normalised(d.Q)),
+        mu=jnp.asarray(inverse_unit_interval(float(d.mu) / float(P_sup))),
+        gamma_theta=jnp.asarray(inverse_positive(float(d.gamma_theta), float(d.gamma_theta))),
+        gamma_k=jnp.asarray(inverse_positive(float(d.gamma_k), float(d.gamma_k))),
+        sigma0=jnp.asarray(inverse_positive(float(d.sigma0), float(d.sigma0))),
+        K0=jnp.asarray(inverse_positive(float(d.K0), float(d.K0))),
+        K_offset=jnp.zeros((m, n)),
+        frame=frame,
+    )
+    new = tunable.design()
+    for name, a, b in (("G0", new.G0, d.G0), ("A_m", new.A_m, d.A_m)):
+        if not np.allclose(np.asarray(a), np.asarray(b), rtol=1e-8, atol=1e-8 * (1 + np.max(np.abs(np.asarray(b))))):
+            raise ValueError(f"{name}: the given poles do not reproduce the scenario's {name}")
+    return tunable
+
+
+def filter_spec(tunable: Tunable, names: Iterable[str]) -> Tunable:
+    """A pytree of bools like `tunable`: True on the named leaves, False elsewhere."""
+    names = tuple(names)
+    unknown = [x for x in names if x not in LEAVES]
+    if unknown:
+        raise ValueError(f"unknown tunable leaves {unknown} (known: {', '.join(LEAVES)})")
+    spec = jax.tree_util.tree_map(lambda _: False, tunable)
+    for name in names:
+        spec = eqx.tree_at(lambda t, name=name: getattr(t, name), spec, True)
+    return spec

@@ -1,0 +1,62 @@
+"""Shared test helpers: small closed loops and random states."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxadapt import ClosedLoop, ClosedLoopState, Design, LinearPlant, TwoLinkArm, make_loop, place_observer_poles
+from jaxadapt.scenario import load
+from jaxadapt.reproduce import scenario_path
+from reference import DenseLoop
+
+
+def paper_scenario(name="fig6_7"):
+    return load(scenario_path(name))
+
+
+def random_linear_design(n, m, seed, switch="continuous", realisation="full", sigma0=0.3, K0=0.5):
+    """A random design for an n-state, m-output linear plant in block observable form."""
+    rng = np.random.default_rng(seed)
+    sizes = [n // m + (1 if i < n % m else 0) for i in range(m)]
+    A = np.zeros((n, n))
+    C = np.zeros((m, n))
+    start = 0
+    for i, k in enumerate(sizes):
+        A[start : start + k - 1, start + 1 : start + k] = np.eye(k - 1)  # chain of integrators
+        A[start + k - 1, start : start + k] = -rng.uniform(0.5, 2.0, k)
+        C[i, start] = 1.0
+        start += k
+    G0 = np.asarray(place_observer_poles(A, C, -np.linspace(1.0, 3.0, n)))
+    A_m = -np.eye(n) * 2.0 + 0.3 * rng.standard_normal((n, n))
+    design = Design(
+        A=jnp.asarray(A), C=jnp.asarray(C), G0=jnp.asarray(G0), gamma_theta=jnp.asarray(0.7), A_m=jnp.asarray(A_m),
+        gamma_k=jnp.asarray(1.3), sigma0=jnp.asarray(sigma0), K0=jnp.asarray(K0), Q=jnp.eye(n), mu=jnp.asarray(0.1),
+        switch=switch, realisation=realisation,
+    )
+    G = 0.5 * rng.standard_normal((n, m))
+    B = rng.standard_normal((n, m))
+    return design, LinearPlant(A, C, G, B)
+
+
+def dense_of(loop: ClosedLoop, design: Design) -> DenseLoop:
+    if isinstance(loop.plant, TwoLinkArm):
+        p = loop.plant
+        plant = ("arm", tuple(float(getattr(p, k)) for k in ("L1", "L2", "M1", "M2", "g")))
+    else:
+        plant = ("linear", (np.asarray(loop.plant.G), np.asarray(loop.plant.B)))
+    d = design
+    return DenseLoop(
+        plant, d.A, d.C, d.G0, float(d.gamma_theta), d.A_m, float(d.gamma_k), float(d.sigma0), float(d.K0), d.switch
+    )
+
+
+def random_state(loop: ClosedLoop, key, scale=0.5) -> ClosedLoopState:
+    """A random full-realisation state of the right shapes."""
+    n, m = loop.observer.A.shape[0], loop.observer.C.shape[0]
+    p = 4 if isinstance(loop.plant, TwoLinkArm) else n
+    shapes = ClosedLoopState(plant=(p,), x_hat=(n,), B_hat=(n, m), G_hat=(n, m), X=(2 * m, n, n), K=(m, n), Y=(n, n, n))
+    keys = jax.random.split(key, 7)
+    return ClosedLoopState(*[scale * jax.random.normal(k, s) for k, s in zip(keys, shapes)])
+
+
+__all__ = ["paper_scenario", "random_linear_design", "dense_of", "random_state", "make_loop"]

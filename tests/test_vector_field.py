@@ -1,0 +1,70 @@
+"""The structured vector field equals the literal dense formulas of method.md."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import dense_of, paper_scenario, random_linear_design, random_state
+from reference import flatten
+
+from jaxadapt import make_loop
+from jaxadapt.design import certificate_margin, spr_pair
+
+
+def _compare(loop, design, key):
+    state = random_state(loop, key)
+    ours = flatten(loop.vector_field(0.0, state))
+    ref = dense_of(loop, design).rhs(0.0, flatten(state))
+    np.testing.assert_allclose(ours, ref, rtol=1e-12, atol=1e-12 * np.max(np.abs(ref)))
+
+
+@pytest.mark.parametrize("switch", ["hard", "continuous"])
+def test_arm_vector_field_matches_dense(switch):
+    sc = paper_scenario()
+    design = sc.design
+    for K0 in (0.5, 2.0, 1e3):  # sigma fully on, ramping, off
+        d = type(design)(**{**{f: getattr(design, f) for f in design.__dataclass_fields__}, "switch": switch, "K0": jnp.asarray(K0)})
+        loop = make_loop(sc.plant, d)
+        for i in range(3):
+            _compare(loop, d, jax.random.PRNGKey(10 * i + int(K0)))
+
+
+@pytest.mark.parametrize("n,m", [(3, 1), (5, 2), (6, 3)])
+@pytest.mark.parametrize("switch", ["hard", "continuous"])
+def test_linear_vector_field_matches_dense(n, m, switch):
+    design, plant = random_linear_design(n, m, seed=n * m, switch=switch)
+    loop = make_loop(plant, design)
+    for i in range(3):
+        _compare(loop, design, jax.random.PRNGKey(i))
+
+
+def test_certificate_margin_matches_dense():
+    design, plant = random_linear_design(4, 2, seed=3, sigma0=0.7)
+    loop = make_loop(plant, design)
+    P, _, _ = spr_pair(design.A_m, design.C, design.Q)
+    for i in range(3):
+        state = random_state(loop, jax.random.PRNGKey(i))
+        ours = certificate_margin(P, design.mu, design.C, design.sigma0, state.Y, state.B_hat, state.K)
+        ref = dense_of(loop, design).certificate_margin(flatten(state), np.asarray(P), float(design.mu))
+        np.testing.assert_allclose(ours, ref, rtol=1e-11)
+
+
+def test_reduced_filters_are_the_full_filters():
+    """The Faddeev-LeVerrier realisation reproduces X_j(t) of the full filter bank."""
+    from jaxadapt import FilterBank
+    import diffrax
+
+    A = jnp.asarray(paper_scenario().design.A_m)
+    full, red = FilterBank(A, "full"), FilterBank(A, "reduced")
+    s = lambda t: jnp.stack([jnp.sin(1.3 * t), jnp.cos(0.4 * t) + t / 5, jnp.exp(-t)])  # noqa: E731
+
+    def solve(bank):
+        term = diffrax.ODETerm(lambda t, F, args: bank.derivative(F, s(t)))
+        sol = diffrax.diffeqsolve(
+            term, diffrax.Dopri8(), 0.0, 4.0, 1e-3, bank.init(3), saveat=diffrax.SaveAt(ts=jnp.linspace(0, 4, 9)),
+            stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-14), max_steps=100_000,
+        )
+        return jax.vmap(bank.matrices)(sol.ys)
+
+    # integrator accuracy at rtol 1e-12 over 4 s; a wrong coefficient gives O(1) errors
+    np.testing.assert_allclose(solve(red), solve(full), rtol=1e-9, atol=1e-9)
