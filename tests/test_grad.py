@@ -1,0 +1,84 @@
+"""jax.grad through a rollout matches central finite differences."""
+
+import dataclasses
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import paper_scenario
+
+from jaxadapt import Integrator, initial_state, make_loop, simulate
+
+
+def _rollout_loss(r):
+    """integral of |q|^2 (trapezoid on the save grid) plus a small final-gain term."""
+    y2 = jnp.sum(r.states.plant[:, :2] ** 2, axis=-1)
+    return jnp.sum(0.5 * (y2[1:] + y2[:-1]) * jnp.diff(r.ts)) + 1e-4 * jnp.sum(r.final.K**2)
+
+
+@functools.cache
+def _loss_fn(switch="continuous", integrator=Integrator(solver="rk4", dt=0.005)):
+    sc = paper_scenario("fig6_7")
+    base = sc.design
+    ts = jnp.linspace(0.0, 2.0, 101)
+
+    def loss(sigma0, K0, A_m):
+        design = eqx.tree_at(lambda d: (d.sigma0, d.K0, d.A_m), base, (sigma0, K0, A_m))
+        design = dataclasses.replace(design, switch=switch)
+        loop = make_loop(sc.plant, design)
+        r = simulate(loop, initial_state(loop, sc.initial), ts, integrator)
+        return _rollout_loss(r)
+
+    # sigma is active: ||k(0)|| ~ 229 sits inside the continuous ramp [K0, 2 K0]
+    return jax.jit(loss), (jnp.asarray(0.5), jnp.asarray(150.0), base.A_m)
+
+
+def _central(f, args, i, index, h):
+    def shifted(d):
+        a = list(args)
+        a[i] = a[i].at[index].add(d) if index is not None else a[i] + d
+        return f(*a)
+
+    return (shifted(h) - shifted(-h)) / (2 * h)
+
+
+def test_grad_matches_finite_differences():
+    loss, args = _loss_fn()
+    grads = jax.grad(loss, argnums=(0, 1, 2))(*args)
+    checks = [(0, None, 1e-4), (1, None, 1e-3), (2, (1, 0), 1e-4), (2, (1, 1), 1e-4), (2, (3, 2), 1e-4), (2, (3, 1), 1e-4)]
+    for i, index, h in checks:
+        g = grads[i] if index is None else grads[i][index]
+        fd = _central(loss, args, i, index, h)
+        assert abs(float(g)) > 1e-8, (i, index)  # a real, nonzero sensitivity
+        np.testing.assert_allclose(g, fd, rtol=1e-4, err_msg=f"argument {i} entry {index}")
+
+
+def test_hard_switch_has_no_K0_gradient_but_continuous_does():
+    """method.md: the hard switch's derivative w.r.t. K0 is zero almost everywhere."""
+    hard, args = _loss_fn("hard")
+    cont, _ = _loss_fn("continuous")
+    assert float(jax.grad(hard, argnums=1)(*args)) == 0.0
+    assert abs(float(jax.grad(cont, argnums=1)(*args))) > 1e-8
+
+
+@pytest.mark.parametrize("realisation", ["reduced"])
+def test_grad_through_adaptive_solver(realisation):
+    """Reverse mode through the adaptive solver agrees with finite differences too."""
+    sc = paper_scenario("fig6_7")
+    ts = jnp.linspace(0.0, 1.0, 51)
+
+    @jax.jit
+    def loss(sigma0):
+        design = eqx.tree_at(lambda d: (d.sigma0, d.K0), sc.design, (sigma0, jnp.asarray(150.0)))
+        design = dataclasses.replace(design, realisation=realisation)
+        loop = make_loop(sc.plant, design)
+        r = simulate(loop, initial_state(loop, sc.initial), ts, Integrator(rtol=1e-11, atol=1e-12))
+        return _rollout_loss(r)
+
+    s = jnp.asarray(0.5)
+    g = jax.grad(loss)(s)
+    fd = (loss(s + 1e-4) - loss(s - 1e-4)) / 2e-4
+    np.testing.assert_allclose(g, fd, rtol=1e-4)

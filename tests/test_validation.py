@@ -1,0 +1,121 @@
+"""Bad input gets an error naming the field; a blow-up is a status, not an exception."""
+
+import dataclasses
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import paper_scenario
+
+from jaxadapt import Integrator, initial_state, make_loop, simulate
+from jaxadapt.scenario import ScenarioError, from_dict, load
+
+BAD = [
+    ({"plant": {"M1": -1.0}}, r"\[plant\] M1"),
+    ({"plant": {"L2": 0.0}}, r"\[plant\] L2"),
+    ({"plant": {"q0": [0.1, 0.2, 0.3]}}, r"\[plant\] q0"),
+    ({"plant": {"q0": [float("nan"), 0.0]}}, r"\[plant\] q0.*finite"),
+    ({"plant": {"kind": "pendulum"}}, r"\[plant\] kind"),
+    ({"plant": {"kind": "linear", "B": [[1.0, 0], [0, 1], [0, 0], [0, 0]]}}, r"\[plant\] G.*required"),
+    ({"plant": {"G": [[1.0]]}}, r"\[plant\] G.*not a key"),
+    ({"plant": {"colour": "red"}}, r"\[plant\] colour.*unknown key"),
+    ({"plotting": {}}, r"unknown section \[plotting\]"),
+    ({"observer": {"A": [[0.0, 1.0], [1.0, 0.0]]}}, r"\[observer\] C"),
+    ({"observer": {"G0": [[1.0, 0.0], [0.0, 0.0], [0.0, 1.0], [0.0, 0.0]]}}, r"\[observer\] G0.*Hurwitz"),
+    ({"observer": {"poles": [-1.0, -2.0, 3.0, -4.0]}}, r"\[observer\] poles"),
+    ({"observer": {"poles": [-1.0, -2.0, -3.0, -4.0], "G0": [[0.0] * 2] * 4}}, r"G0, poles"),
+    ({"observer": {"B_hat_init": [[1.0, 2.0]]}}, r"\[observer\] B_hat_init.*shape"),
+    ({"observer": {"x_hat_init": [0.0, float("inf"), 0.0, 0.0]}}, r"\[observer\] x_hat_init"),
+    ({"controller": {"A_m": np.eye(4).tolist()}}, r"\[controller\] A_m.*Hurwitz"),
+    ({"controller": {"K0": -5.0}}, r"\[controller\] K0"),
+    ({"controller": {"switch": "soft"}}, r"\[controller\] switch"),
+    ({"controller": {"Q": (-np.eye(4)).tolist()}}, r"\[controller\] Q"),
+    ({"controller": {"mu": 100.0}}, r"\[controller\] mu"),
+    ({"controller": {"sigma0": "big"}}, r"\[controller\] sigma0.*number"),
+    ({"simulation": {"t1": 0.0}}, r"\[simulation\] t1"),
+    ({"simulation": {"t1": -3.0}}, r"\[simulation\] t1"),
+    ({"simulation": {"save_dt": 50.0}}, r"\[simulation\] save_dt"),
+    ({"simulation": {"rtol": float("nan")}}, r"\[simulation\] rtol"),
+    ({"simulation": {"solver": "rk4"}}, r"\[simulation\] dt"),
+    ({"simulation": {"max_steps": 10.5}}, r"\[simulation\] max_steps"),
+    ({"random_init": {"spread_K": -0.1}}, r"\[random_init\] spread_K"),
+    ({"random_init": {"seed": 1.5}}, r"\[random_init\] seed"),
+]
+
+
+@pytest.mark.parametrize("raw,match", BAD)
+def test_bad_scenario_names_the_field(raw, match):
+    with pytest.raises(ScenarioError, match=match):
+        from_dict(raw)
+
+
+def test_defaults_are_valid_and_documented_values():
+    sc = from_dict({})
+    assert sc.config["controller"]["K0"] == 300.0 and sc.config["controller"]["switch"] == "continuous"
+    assert sc.config["simulation"]["t1"] == 20.0 and sc.config["simulation"]["save_dt"] == 0.01
+    np.testing.assert_allclose(np.sort(np.linalg.eigvals(sc.design.A + sc.design.G0 @ sc.design.C).real), [-6, -5, -4, -3], atol=1e-8)
+
+
+def test_linear_plant_scenario():
+    A = [[0.0, 1.0], [-2.0, -3.0]]
+    sc = from_dict({
+        "plant": {"kind": "linear", "G": [[0.5], [0.1]], "B": [[0.0], [1.0]], "x0": [1.0, 0.0]},
+        "observer": {"A": A, "C": [[1.0, 0.0]], "poles": [-2.0, -3.0]},
+        "controller": {"A_m": [[-1.0, 0.0], [0.0, -2.0]]},
+        "simulation": {"t1": 2.0},
+    })
+    assert sc.design.A.shape == (2, 2) and sc.initial.K.shape == (1, 2)
+
+
+def test_cli_reports_bad_file_without_traceback(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[controller]\nK0 = -1.0\n")
+    p = subprocess.run([sys.executable, "-m", "jaxadapt.cli", "simulate", str(bad), "--out", str(tmp_path / "r.npz")],
+                       capture_output=True, text=True)
+    assert p.returncode == 2
+    assert "[controller] K0" in p.stderr and "Traceback" not in p.stderr
+    p = subprocess.run([sys.executable, "-m", "jaxadapt.cli", "simulate", str(tmp_path / "missing.toml"), "--out", "x.npz"],
+                       capture_output=True, text=True)
+    assert p.returncode == 2 and "no such file" in p.stderr and "Traceback" not in p.stderr
+    bad.write_text("[controller\nK0 = 1")
+    p = subprocess.run([sys.executable, "-m", "jaxadapt.cli", "simulate", str(bad), "--out", "x.npz"], capture_output=True, text=True)
+    assert p.returncode == 2 and "not valid TOML" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_blow_up_is_reported_as_diverged_with_finite_data():
+    sc = paper_scenario("fig6_7")
+    loop = make_loop(sc.plant, sc.design)
+    init = sc.initial._replace(K=jnp.zeros_like(sc.initial.K))  # no stabilising gain: the arm falls
+    r = simulate(loop, initial_state(loop, init), jnp.asarray(sc.ts), sc.integrator)
+    assert int(r.status) == 1
+    assert 0.0 < float(r.t_final) < 5.0  # stopped early, at the fall
+    valid = np.asarray(r.valid)
+    assert valid.sum() > 10 and not valid.all()
+    for leaf in (r.states.plant, r.states.K, r.states.x_hat):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    assert np.max(np.abs(np.asarray(r.final.plant[:2]))) >= np.pi  # the event fired on |q| > y_max
+
+
+def test_nonfinite_state_is_diverged_not_nan():
+    sc = paper_scenario("fig6_7")
+    loop = make_loop(sc.plant, sc.design)
+    init = sc.initial._replace(x_hat=sc.initial.x_hat.at[0].set(jnp.nan))
+    for integrator in (sc.integrator, Integrator(solver="rk4", dt=0.01)):
+        r = simulate(loop, initial_state(loop, init), jnp.asarray(sc.ts[:101]), integrator)
+        assert int(r.status) == 1
+        assert np.all(np.isfinite(np.asarray(r.states.K)))
+
+
+def test_scenario_round_trips_through_toml(tmp_path):
+    from jaxadapt.scenario import to_toml
+
+    sc = load(paper_scenario.__globals__["scenario_path"]("fig3_4_random_init"))
+    path = tmp_path / "again.toml"
+    path.write_text(to_toml(sc.config))
+    again = load(path)
+    for a, b in zip(sc.initial, again.initial):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(sc.design.A_m, again.design.A_m)
+    assert dataclasses.asdict(sc.integrator) == dataclasses.asdict(again.integrator)
