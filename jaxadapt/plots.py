@@ -42,16 +42,23 @@ def torques(result, scenario, title, path):
 
 
 def parameters_gains(result, scenario, title, path):
+    """Each estimate and gain as its change from the initial value (left) and in
+    absolute terms (right), over the first 20 s where the adaptation happens."""
     t, keep = _valid(result)
     st = result.rollout.states
-    fig, axes = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
-    for ax, name, x in zip(axes, ("B_hat", "G_hat", "K"), (st.B_hat, st.G_hat, st.K)):
+    window = t <= min(t[-1], 20.0)
+    fig, axes = plt.subplots(3, 2, figsize=(10, 8), sharex=True)
+    names = {"B_hat": r"$\hat B$", "G_hat": r"$\hat G$", "K": "$K$"}
+    for row, (name, x) in zip(axes, (("B_hat", st.B_hat), ("G_hat", st.G_hat), ("K", st.K))):
         x = np.asarray(x)[keep].reshape(len(t), -1)
         nz = np.any(np.abs(x) > 1e-12, axis=0)
-        ax.plot(t, x[:, nz], lw=1)
-        ax.set(ylabel={"B_hat": r"$\hat B$ entries", "G_hat": r"$\hat G$ entries", "K": "$K$ entries"}[name])
-    axes[0].set_title(f"Estimates and gains: {title}")
-    axes[-1].set_xlabel("time (s)")
+        row[0].plot(t[window], (x - x[0])[window][:, nz], lw=1)
+        row[0].set(ylabel=f"{names[name]}(t) - {names[name]}(0)")
+        row[1].plot(t[window], x[window][:, nz], lw=1)
+        row[1].set(ylabel=f"{names[name]} entries")
+    fig.suptitle(f"Estimates and gains: {title}")
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
     _save(fig, path)
 
 
