@@ -1,30 +1,37 @@
 """jaxadapt: multivariable adaptive output-feedback regulation with an adaptive observer,
 as a differentiable JAX simulator (method.md restates the paper's equations)."""
 
-from .closed_loop import ClosedLoop as ClosedLoop, ClosedLoopState as ClosedLoopState, Multisine as Multisine
-from .design import (
-    arm_reference_model as arm_reference_model,
-    arm_truth as arm_truth,
-    certificate_margin as certificate_margin,
-    matching_gain as matching_gain,
-    place_observer_poles as place_observer_poles,
-    solve_lyapunov as solve_lyapunov,
-    spr_pair as spr_pair,
-    to_observer_form as to_observer_form,
-)
-from .filters import FilterBank as FilterBank, faddeev_leverrier as faddeev_leverrier
+from .closed_loop import ClosedLoop as ClosedLoop
+from .closed_loop import ClosedLoopState as ClosedLoopState
+from .closed_loop import Multisine as Multisine
+from .design import arm_reference_model as arm_reference_model
+from .design import arm_truth as arm_truth
+from .design import certificate_margin as certificate_margin
+from .design import matching_gain as matching_gain
+from .design import nominal_initialisation as nominal_initialisation
+from .design import place_observer_poles as place_observer_poles
+from .design import solve_lyapunov as solve_lyapunov
+from .design import spr_pair as spr_pair
+from .design import to_observer_form as to_observer_form
+from .filters import FilterBank as FilterBank
+from .filters import faddeev_leverrier as faddeev_leverrier
 from .metrics import summarise as summarise
 from .observer import AdaptiveObserver as AdaptiveObserver
-from .plants import AbstractPlant as AbstractPlant, LinearPlant as LinearPlant, TwoLinkArm as TwoLinkArm
+from .plants import AbstractPlant as AbstractPlant
+from .plants import LinearPlant as LinearPlant
+from .plants import TwoLinkArm as TwoLinkArm
 from .regulator import AdaptiveRegulator as AdaptiveRegulator
-from .scenario import Scenario as Scenario, ScenarioError as ScenarioError, from_dict as from_dict, load as load
-from .setup import (
-    Design as Design,
-    Initial as Initial,
-    initial_state as initial_state,
-    make_loop as make_loop,
-    perturb_estimates as perturb_estimates,
-)
-from .simulate import Integrator as Integrator, Rollout as Rollout, simulate as simulate
+from .scenario import Scenario as Scenario
+from .scenario import ScenarioError as ScenarioError
+from .scenario import from_dict as from_dict
+from .scenario import load as load
+from .setup import Design as Design
+from .setup import Initial as Initial
+from .setup import initial_state as initial_state
+from .setup import make_loop as make_loop
+from .setup import perturb_estimates as perturb_estimates
+from .simulate import Integrator as Integrator
+from .simulate import Rollout as Rollout
+from .simulate import simulate as simulate
 
 __version__ = "0.1.0"

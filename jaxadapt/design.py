@@ -44,10 +44,10 @@ def place_observer_poles(A: Float[Array, "n n"], C: Float[Array, "m n"], poles) 
         Ab = A[a:b, a:b]
         k = b - a
         # Ackermann for the dual pair (A_b^T, e_1): g = -phi(A_b) O^{-1} e_k
-        O = jnp.stack([jnp.linalg.matrix_power(Ab, j)[0] for j in range(k)])
-        coeffs = jnp.poly(poles[a:b]).real if k > 0 else jnp.ones(1)
+        obs = jnp.stack([jnp.linalg.matrix_power(Ab, j)[0] for j in range(k)])
+        coeffs = jnp.poly(poles[a:b]).real
         phi = sum(c * jnp.linalg.matrix_power(Ab, k - j) for j, c in enumerate(coeffs))
-        g = -phi @ jnp.linalg.solve(O, jnp.eye(k)[:, -1])
+        g = -phi @ jnp.linalg.solve(obs, jnp.eye(k)[:, -1])
         G0 = G0.at[a:b, i].set(g)
     return G0
 
@@ -133,3 +133,12 @@ def certificate_margin(P, mu, C, sigma0, Yi: Float[Array, "n n n"], B_hat, K) ->
     second = sigma0 * jnp.linalg.norm(P @ YBk) * jnp.linalg.norm(C, ord=2)
     return mu * lam - first - second
 
+
+
+def nominal_initialisation(arm: TwoLinkArm, A, C, A_m) -> tuple[Float[Array, "4 2"], Float[Array, "4 2"], Float[Array, "2 4"]]:
+    """(B_hat(0), G_hat(0), K(0)) from a model of the arm: its linearisation in the
+    observer's coordinates and the matching gain K* of it (method.md, last section).
+    The scheme needs this start: from K(0) = 0 the upright arm falls."""
+    G, B, _ = arm_truth(arm, A, C)
+    K, _ = matching_gain(A, C, G, B, A_m)
+    return B, G, K

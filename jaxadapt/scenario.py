@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .design import arm_reference_model, arm_truth, matching_gain, place_observer_poles, spr_pair
+from .filters import REALISATIONS
 from .plants import LinearPlant, TwoLinkArm
 from .regulator import SWITCHES
-from .filters import REALISATIONS
 from .setup import Design, Initial, perturb_estimates
 from .simulate import SOLVERS, Integrator, save_times
 
@@ -249,7 +249,7 @@ def from_dict(raw: dict) -> Scenario:
     cc["switch"] = _choice(get("controller", "switch"), _field("controller", "switch"), SWITCHES)
     if given("controller", "K_init"):
         K = _array(get("controller", "K_init"), _field("controller", "K_init"), (m, n))
-    elif nominal is not None:
+    elif nominal is not None:  # = design.nominal_initialisation of the nominal arm
         K = np.asarray(matching_gain(A, C, nominal[0], nominal[1], A_m)[0])
     else:
         K = np.zeros((m, n))

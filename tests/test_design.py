@@ -7,11 +7,18 @@ import pytest
 import scipy.linalg
 from helpers import paper_scenario, random_linear_design
 
-from jaxadapt import arm_truth, matching_gain, place_observer_poles, solve_lyapunov, spr_pair, to_observer_form
+from jaxadapt import (
+    TwoLinkArm,
+    arm_truth,
+    matching_gain,
+    place_observer_poles,
+    solve_lyapunov,
+    spr_pair,
+    to_observer_form,
+)
 from jaxadapt.design import arm_reference_model
 from jaxadapt.filters import faddeev_leverrier
 from jaxadapt.scenario import PAPER_A, PAPER_C
-from jaxadapt import TwoLinkArm
 
 A, C = jnp.asarray(PAPER_A), jnp.asarray(PAPER_C)
 
@@ -84,3 +91,14 @@ def test_faddeev_leverrier_adjugate():
     s = 0.7 + 1.3j
     adj = sum(N[k] * s ** (3 - k) for k in range(4))
     np.testing.assert_allclose(adj, np.linalg.inv(s * np.eye(4) - M) * np.polyval(np.poly(np.asarray(M)), s), rtol=1e-10)
+
+
+def test_nominal_initialisation_matches_arm():
+    from jaxadapt import nominal_initialisation
+
+    arm = TwoLinkArm(0.8, 1.1, 1.2, 0.9)
+    G, B, T = arm_truth(arm, A, C)
+    A_m = arm_reference_model(T, [-3.0, -3.0, -3.0, -3.0])
+    B0, G0, K0 = nominal_initialisation(arm, A, C, A_m)
+    np.testing.assert_allclose(A + G0 @ C + B0 @ K0, A_m, atol=1e-9)
+    np.testing.assert_allclose(B0, B, atol=1e-12)
