@@ -3,6 +3,7 @@
 import abc
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 from ._types import Array, Float, Scalar
@@ -31,6 +32,12 @@ class TwoLinkArm(AbstractPlant):
     M1: Scalar = eqx.field(converter=jnp.asarray, default=1.0)
     M2: Scalar = eqx.field(converter=jnp.asarray, default=1.0)
     g: Scalar = eqx.field(converter=jnp.asarray, default=9.81)
+
+    def __check_init__(self):
+        for name in ("L1", "L2", "M1", "M2", "g"):
+            value = getattr(self, name)
+            if not isinstance(value, jax.core.Tracer) and not bool(jnp.all(value > 0) & jnp.all(jnp.isfinite(value))):
+                raise ValueError(f"TwoLinkArm.{name} must be positive and finite, got {value}")
 
     def mass_matrix(self, q2) -> tuple:
         """Entries (D11, D12, D22) of D(q), which depends on q2 only."""

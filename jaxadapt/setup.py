@@ -5,6 +5,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._types import Array, Float, Scalar
 from .closed_loop import ClosedLoop, ClosedLoopState
@@ -32,6 +33,17 @@ class Design(eqx.Module):
     mu: Scalar
     switch: str = eqx.field(static=True, default="continuous")
     realisation: str = eqx.field(static=True, default="full")
+
+    def __check_init__(self):
+        n, m = self.A.shape[-1], self.C.shape[-2]
+        shapes = {"A": (n, n), "C": (m, n), "G0": (n, m), "A_m": (n, n), "Q": (n, n)}
+        for name, shape in shapes.items():
+            if getattr(self, name).shape[-len(shape):] != shape:
+                raise ValueError(f"Design.{name} must have shape {shape}, got {getattr(self, name).shape}")
+        for name in ("A0", "A_m"):
+            M = self.A + self.G0 @ self.C if name == "A0" else self.A_m
+            if not isinstance(M, jax.core.Tracer) and M.ndim == 2 and np.max(np.linalg.eigvals(np.asarray(M)).real) >= 0:
+                raise ValueError(f"Design: {'A + G0 C' if name == 'A0' else 'A_m'} must be Hurwitz")
 
 
 class Initial(NamedTuple):

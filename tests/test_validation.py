@@ -119,3 +119,20 @@ def test_scenario_round_trips_through_toml(tmp_path):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(sc.design.A_m, again.design.A_m)
     assert dataclasses.asdict(sc.integrator) == dataclasses.asdict(again.integrator)
+
+
+def test_public_constructors_validate():
+    from jaxadapt import Design, LinearPlant, TwoLinkArm
+
+    with pytest.raises(ValueError, match="M2"):
+        TwoLinkArm(M2=-0.5)
+    with pytest.raises(ValueError, match="L1"):
+        TwoLinkArm(L1=float("nan"))
+    with pytest.raises(ValueError, match="LinearPlant.B"):
+        LinearPlant(np.zeros((2, 2)), np.ones((1, 2)), np.zeros((2, 1)), np.zeros((3, 1)))
+    d = paper_scenario().design
+    fields = {f: getattr(d, f) for f in d.__dataclass_fields__}
+    with pytest.raises(ValueError, match="A_m must be Hurwitz"):
+        Design(**{**fields, "A_m": jnp.eye(4)})
+    with pytest.raises(ValueError, match="Design.G0"):
+        Design(**{**fields, "G0": jnp.zeros((4, 3))})
