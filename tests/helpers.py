@@ -3,11 +3,11 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+from reference import DenseLoop
 
 from jaxadapt import ClosedLoop, ClosedLoopState, Design, LinearPlant, TwoLinkArm, make_loop, place_observer_poles
-from jaxadapt.scenario import load
 from jaxadapt.reproduce import scenario_path
-from reference import DenseLoop
+from jaxadapt.scenario import load
 
 
 def paper_scenario(name="fig6_7"):

@@ -9,7 +9,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxadapt import Design, Integrator, LinearPlant, Multisine, initial_state, make_loop, place_observer_poles, simulate
+from jaxadapt import (
+    Design,
+    Integrator,
+    LinearPlant,
+    Multisine,
+    make_loop,
+    place_observer_poles,
+    simulate,
+)
 
 A = jnp.array([[0.0, 1.0], [-1.0, -2.0]])
 C = jnp.array([[1.0, 0.0]])

@@ -51,8 +51,9 @@ def test_certificate_margin_matches_dense():
 
 def test_reduced_filters_are_the_full_filters():
     """The Faddeev-LeVerrier realisation reproduces X_j(t) of the full filter bank."""
-    from jaxadapt import FilterBank
     import diffrax
+
+    from jaxadapt import FilterBank
 
     A = jnp.asarray(paper_scenario().design.A_m)
     full, red = FilterBank(A, "full"), FilterBank(A, "reduced")
