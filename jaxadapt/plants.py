@@ -36,7 +36,8 @@ class TwoLinkArm(AbstractPlant):
     def __check_init__(self):
         for name in ("L1", "L2", "M1", "M2", "g"):
             value = getattr(self, name)
-            if not isinstance(value, jax.core.Tracer) and not bool(jnp.all(value > 0) & jnp.all(jnp.isfinite(value))):
+            ok = jnp.all(value > 0) & jnp.all(jnp.isfinite(value))
+            if not isinstance(ok, jax.core.Tracer) and not bool(ok):  # traced values are checked upstream
                 raise ValueError(f"TwoLinkArm.{name} must be positive and finite, got {value}")
 
     def mass_matrix(self, q2) -> tuple:

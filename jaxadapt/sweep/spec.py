@@ -30,6 +30,7 @@ docs/sweeps.md documents every key.
 import copy
 import dataclasses
 import hashlib
+import json
 import math
 import re
 import tomllib
@@ -40,7 +41,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ..scenario import SCHEMA as SCENARIO_SCHEMA, Scenario, ScenarioError, from_dict, to_toml
+from ..scenario import SCHEMA as SCENARIO_SCHEMA
+from ..scenario import Scenario, ScenarioError, from_dict, to_toml
 from .samplers import ARM_PARAMETERS, Sampler
 
 #: "adaptive": the scenario as given; "frozen": gamma_theta = gamma_k = sigma0 = 0,
@@ -107,7 +109,7 @@ class SweepSpec:
     trajectories: int
     trajectory_dt: float
     cases: tuple[Case, ...]
-    hashes: dict  # file -> sha256 of its bytes (the sweep file and base scenarios)
+    hashes: dict  # "config": sha256 of the parsed table; "sweep", "base": {path, sha256} of the files
 
     def units(self):
         """(case, controller) pairs in table order."""
@@ -300,9 +302,9 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
     sw = raw.get("sweep", {})
     _check_keys(sw, SWEEP_SCHEMA["sweep"], "[sweep]")
     get = lambda k: sw.get(k, SWEEP_SCHEMA["sweep"][k])  # noqa: E731
-    hashes = {}
+    hashes = {"config": hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest()}
     if path is not None:
-        hashes[str(path)] = sha256(path)
+        hashes["sweep"] = {"path": str(path), "sha256": sha256(path)}
     base_raw: dict = {}
     if get("base") is not None:
         if not isinstance(get("base"), str):
@@ -314,7 +316,7 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
             raise ScenarioError(f"[sweep] base: no such file {base_path}") from None
         except tomllib.TOMLDecodeError as e:
             raise ScenarioError(f"[sweep] base: {base_path} is not valid TOML ({e})") from None
-        hashes[str(base_path)] = sha256(base_path)
+        hashes["base"] = {"path": str(base_path), "sha256": sha256(base_path)}
     seed = _number(get("seed"), "[sweep] seed", nonnegative=True, integer=True)
     chunk = _number(get("chunk"), "[sweep] chunk", positive=True, integer=True)
     lanes = _number(get("lanes"), "[sweep] lanes", positive=True, integer=True)
@@ -362,7 +364,7 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
             raise ScenarioError(f"[sweep] n: required (the number of samples) for q0 = {settings['q0']!r}")
         else:
             n = n_given
-        title = craw.get("title", cname)
+        title = craw.get("title", cname if "cases" in raw else (get("title") or name))
         if not isinstance(title, str):
             raise ScenarioError(f"{where} title: expected a string")
         cases.append(Case(cname, title, scenario, merged, sampler, settings, n))

@@ -1,0 +1,230 @@
+"""Running a sweep's rollouts: one jitted, vmapped program, sharded over devices.
+
+Each rollout is reduced to its row of numbers inside the program
+(`simulate(..., saveat_fn=trace_fn(loop, design))` then `summarise_trace`), so
+no trajectory is ever stored. The program is always called on a block of
+`lanes` rollouts per device (`lanes x len(devices)` in all; a short block is
+padded with copies of its last sample and the padding dropped), and the sample
+axis is split over the devices with `jax.shard_map` on a one-axis `Mesh`
+(inputs placed with `NamedSharding`). Because XLA's CPU code for a batch
+depends on the batch's size, fixing the compiled per-device batch is what
+makes a sample's row bitwise the same for any chunk size and device count.
+"""
+
+import functools
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ..design import arm_truth
+from ..metrics import summarise_trace, trace_fn
+from ..scenario import Scenario
+from ..setup import Design, Initial, initial_state, make_loop
+from ..simulate import Integrator, save_times, simulate
+from .samplers import draw_batch
+from .spec import Case, SweepSpec, controller_design
+
+AXIS = "samples"
+#: the per-sample values recorded besides the sampler's own (relative Frobenius
+#: deviations of the initial estimates from the case's base estimates)
+DEVIATIONS = ("dB_hat0", "dG_hat0", "dK0")
+#: what a trajectory file keeps of the trace
+TRAJECTORY_KEYS = ("y", "u", "e1", "K_norm", "margin")
+
+
+class Drawn(NamedTuple):
+    """A block of drawn samples: what the program needs and what the table records."""
+
+    plant: object
+    initial: Initial
+    truth: tuple
+    values: dict
+
+
+def _relative(x, x0):
+    return jnp.linalg.norm(x - x0) / jnp.maximum(jnp.linalg.norm(x0), 1e-300)
+
+
+@functools.partial(jax.jit, static_argnames=("seed", "at_rest"))
+def _draw(sampler, plant, initial, nominal, A, C, indices, *, seed: int, at_rest: bool) -> Drawn:
+    """Samples `indices` around a base arm and its initial estimates, with the
+    plants' linearised truth and the estimates' relative deviations. Everything
+    is an argument, so one compiled draw serves every case of the same shapes
+    (and the base arm's parameters are traced, never staged constants)."""
+    base = Scenario(
+        config={"observer": {"x_hat_init": "at_rest" if at_rest else None}},
+        plant=plant, design=None, initial=initial, integrator=None, ts=None, nominal=nominal,
+    )  # fmt: skip
+    s = draw_batch(sampler, base, seed, indices)
+    truth = jax.vmap(lambda p: arm_truth(p, A, C)[:2])(s.plant)
+    dev = jax.vmap(
+        lambda i: (_relative(i.B_hat, initial.B_hat), _relative(i.G_hat, initial.G_hat), _relative(i.K, initial.K))
+    )(s.initial)
+    return Drawn(s.plant, s.initial, truth, {**s.values, **dict(zip(DEVIATIONS, dev))})
+
+
+def rollout_row(plant, initial: Initial, truth, design: Design, ts, integrator: Integrator) -> dict:
+    """One rollout reduced to its numbers (`summarise_trace`), never storing the trajectory."""
+    loop = make_loop(plant, design)
+    r = simulate(loop, initial_state(loop, initial), ts, integrator, saveat_fn=trace_fn(loop, design))
+    return summarise_trace(r.ts, r.states, r.valid, r.final, r.status, r.t_final, r.num_steps, truth)
+
+
+@functools.cache
+def _program(integrator: Integrator, mesh: Mesh):
+    local = jax.vmap(
+        lambda p, i, t, d, ts: rollout_row(p, i, t, d, ts, integrator), in_axes=(0, 0, 0, None, None)
+    )
+    batch, rep = PartitionSpec(AXIS), PartitionSpec()
+    # check_vma=False: diffrax's while loops start from unvarying carries, which the
+    # varying-manual-axes check rejects although every member is independent
+    sharded = jax.shard_map(
+        local, mesh=mesh, in_specs=(batch, batch, batch, rep, rep), out_specs=batch, check_vma=False
+    )
+    return jax.jit(sharded)
+
+
+@functools.cache
+def _trajectory_program(integrator: Integrator):
+    def one(plant, initial, design, ts):
+        loop = make_loop(plant, design)
+        r = simulate(loop, initial_state(loop, initial), ts, integrator, saveat_fn=trace_fn(loop, design))
+        return {**{k: r.states[k] for k in TRAJECTORY_KEYS}, "valid": r.valid, "status": r.status}
+
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, None, None)))
+
+
+def _to_host(tree):
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        tree = multihost_utils.process_allgather(tree, tiled=True)
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+class Runner:
+    """Runs chunks of a sweep on `devices` (default: all, `jax.devices()`)."""
+
+    def __init__(self, spec: SweepSpec, devices=None):
+        self.spec = spec
+        self.devices = list(jax.devices() if devices is None else devices)
+        self.mesh = Mesh(np.array(self.devices), (AXIS,))
+        self.block = spec.lanes * len(self.devices)
+        rep = NamedSharding(self.mesh, PartitionSpec())
+        self._replicated = {}
+        for case in spec.cases:
+            for controller in spec.controllers:
+                design = controller_design(case.scenario.design, controller)
+                self._replicated[case.name, controller] = jax.device_put((design, jnp.asarray(case.scenario.ts)), rep)
+
+    def draw(self, case: Case, indices) -> Drawn:
+        """Samples `indices` of `case`, drawn `lanes` at a time (a fixed compiled batch)."""
+        sc = case.scenario
+        at_rest = isinstance(sc.config["observer"]["x_hat_init"], str)
+
+        def fn(idx):
+            args = (case.sampler, sc.plant, sc.initial, sc.nominal, sc.design.A, sc.design.C, idx)
+            return _draw(*args, seed=self.spec.seed, at_rest=at_rest)
+
+        lanes = self.spec.lanes
+        indices = np.asarray(indices)
+        padded = np.concatenate([indices, np.repeat(indices[-1:], (-len(indices)) % lanes)])
+        parts = [jax.device_get(fn(jnp.asarray(padded[i : i + lanes]))) for i in range(0, len(padded), lanes)]
+        return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[: len(indices)], *parts)
+
+    def _padded(self, indices):
+        indices = np.asarray(indices)
+        pad = (-len(indices)) % self.block
+        return np.concatenate([indices, np.repeat(indices[-1:], pad)]) if pad else indices
+
+    def _place(self, drawn: Drawn):
+        sharding = NamedSharding(self.mesh, PartitionSpec(AXIS))
+
+        def put(x):
+            x = np.asarray(x)
+            return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+        return jax.tree_util.tree_map(put, (drawn.plant, drawn.initial, drawn.truth))
+
+    def chunk(self, case: Case, controller: str, indices, on_block: Callable[[int], None] | None = None) -> dict:
+        """Rows (dict of arrays, one entry per index) of samples `indices` of `case`."""
+        indices = np.asarray(indices)
+        padded = self._padded(indices)
+        drawn = self.draw(case, padded)
+        design, ts = self._replicated[case.name, controller]
+        program = _program(case.scenario.integrator, self.mesh)
+        blocks = []
+        for start in range(0, len(padded), self.block):
+            part = jax.tree_util.tree_map(lambda x: x[start : start + self.block], drawn)
+            blocks.append(program(*self._place(part), design, ts))  # dispatched, not waited on
+        results = []
+        for b, out in enumerate(blocks):
+            results.append(_to_host(out))
+            if on_block is not None:
+                on_block(min(self.block, len(indices) - b * self.block))
+        rows = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[: len(indices)], *results)
+        values = jax.tree_util.tree_map(lambda x: x[: len(indices)], drawn.values)
+        return {"index": indices, **values, **rows}
+
+    def trajectories(self, case: Case, controller: str, count: int) -> dict:
+        """Downsampled traces (every `trajectory_dt`) of the first `count` samples."""
+        indices = np.arange(min(count, case.n))
+        drawn = self.draw(case, indices)
+        ts = save_times(float(case.scenario.ts[-1]), self.spec.trajectory_dt)
+        design = controller_design(case.scenario.design, controller)
+        out = _trajectory_program(case.scenario.integrator)(drawn.plant, drawn.initial, design, jnp.asarray(ts))
+        # computed whole on every process (not sharded): no gather
+        return {"t": ts, "index": indices, **jax.device_get(out), **jax.device_get(drawn.values)}
+
+
+def run_sweep(
+    spec: SweepSpec, out, *, resume: bool = False, devices=None, progress: bool = True, plots: bool = True
+) -> dict:
+    """Run (or resume) a sweep into folder `out`: chunks, rollouts.csv, summary.json, plots.
+
+    **Arguments:** `spec` from `load_spec`; `resume` continues a sweep already in
+    `out` (refused if its sweep file changed); `devices` to shard over (default
+    all); `progress` shows a tqdm bar (rollouts done, rate, ETA) on stderr;
+    `plots` writes DIR/plots/*.png.
+
+    **Returns:** the summary (as written to summary.json).
+    """
+    from tqdm import tqdm
+
+    from . import report
+    from .store import Store
+
+    writer = jax.process_index() == 0
+    store = Store(out, spec, resume=resume, writer=writer)
+    runner = Runner(spec, devices)
+    todo = [c for c in store.chunks() if not store.has_chunk(c[0].name, c[1], c[2])]
+    done = spec.total - sum(stop - start for *_, start, stop in todo)
+    bar = tqdm(
+        total=spec.total, initial=done, unit="rollout", desc=spec.name, disable=not (progress and writer),
+        dynamic_ncols=True, smoothing=0.1,
+    )  # fmt: skip
+    try:
+        for case, controller, k, start, stop in todo:
+            bar.set_postfix_str(f"{case.name}/{controller} chunk {k}", refresh=False)
+            rows = runner.chunk(case, controller, np.arange(start, stop), on_block=bar.update)
+            store.write_chunk(case.name, controller, k, rows)
+    finally:
+        bar.close()
+    if spec.trajectories:
+        for case, controller in spec.units():
+            if not store.trajectory_path(case.name, controller).exists():
+                store.write_trajectories(case.name, controller, runner.trajectories(case, controller, spec.trajectories))
+    if not writer:  # multi-host: process 0 holds every row (all-gathered) and writes the outputs
+        return {}
+    rows = store.rows()
+    store.write_table(rows)
+    summary = report.write_summary(out, spec, rows)
+    if plots:
+        from .plots import write_plots
+
+        write_plots(out, spec, rows)
+    return summary

@@ -1,0 +1,215 @@
+"""A sweep's output folder: manifest, atomically written chunks, the final table.
+
+    DIR/manifest.json                       sweep file + base scenario hashes, versions, layout
+    DIR/chunks/CASE.CONTROLLER.00000.npz    one chunk of rows (written then renamed)
+    DIR/trajectories/CASE.CONTROLLER.npz    optional downsampled traces of the first samples
+    DIR/rollouts.csv                        every row, assembled from the chunks in order
+    DIR/summary.json, DIR/plots/*.png       see report.py, plots.py
+
+Nothing is ever half-written: every file goes through `atomic_write` (write to a
+temporary name in the same folder, then `os.replace`). A killed sweep loses at
+most the chunk in flight, and `--resume` recomputes exactly the missing chunks;
+since a chunk's rows depend only on the seed and the sample indices, the
+resumed table is identical to an uninterrupted one.
+"""
+
+import csv
+import datetime
+import io
+import json
+import math
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from .. import __version__
+from ..run import atomic_write
+from ..scenario import ScenarioError
+from ..simulate import STATUSES
+from .spec import SweepSpec
+
+MANIFEST = "manifest.json"
+FORMAT = 1
+#: the table's columns, in order (docs/sweeps.md explains each)
+SAMPLED = ("q1_0", "q2_0", "L1", "L2", "M1", "M2", "dB_hat0", "dG_hat0", "dK0")
+RESULTS = (
+    "status", "settled", "settling_time", "final_max_abs_y", "peak_abs_u", "int_y2", "int_u2", "max_norm_K",
+    "min_certificate_margin", "final_B_error", "final_G_error", "B_hat_settled", "G_hat_settled", "K_settled",
+    "t_final", "num_steps",
+)  # fmt: skip
+COLUMNS = ("case", "controller", "index", "seed", *SAMPLED, *RESULTS)
+BOOLS = ("settled", "B_hat_settled", "G_hat_settled", "K_settled")
+INTS = ("index", "seed", "num_steps")
+
+
+class ResumeError(ScenarioError):
+    """The output folder holds a different sweep (or one not asked to be resumed)."""
+
+
+def manifest_for(spec: SweepSpec) -> dict:
+    return {
+        "format": FORMAT,
+        "sweep": spec.name,
+        "title": spec.title,
+        "files": {k: v for k, v in spec.hashes.items() if k != "config"},
+        "config_sha256": spec.hashes["config"],
+        "jaxadapt_version": __version__,
+        "jax_version": jax.__version__,
+        "x64": bool(jax.config.jax_enable_x64),
+        "seed": spec.seed,
+        "chunk": spec.chunk,
+        "lanes": spec.lanes,
+        "units": [
+            {"case": c.name, "controller": k, "n": c.n, "chunks": math.ceil(c.n / spec.chunk)} for c, k in spec.units()
+        ],
+    }
+
+
+#: manifest entries that must agree for a resume (what determines the rows)
+_IDENTITY = ("format", "config_sha256", "jaxadapt_version", "x64", "seed", "chunk", "lanes", "units")
+
+
+def _write_json(path, data):
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(data, indent=2) + "\n"))
+
+
+class Store:
+    """The output folder of one sweep. Refuses to mix two different sweeps."""
+
+    def __init__(self, out, spec: SweepSpec, resume: bool = False, writer: bool = True):
+        self.out = Path(out)
+        self.spec = spec
+        self.writer = writer  # only one process of a multi-host run writes
+        path = self.out / MANIFEST
+        want = manifest_for(spec)
+        if path.exists() and (writer or resume):  # other processes of a multi-host run trust process 0
+            have = json.loads(path.read_text())
+            if not resume:
+                raise ResumeError(
+                    f"{self.out} already holds a sweep ({MANIFEST}); pass --resume to continue it, "
+                    "or choose another --out"
+                )
+            self._check(have, want)
+            self.manifest = have
+        else:
+            self.manifest = {**want, "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
+            if writer:
+                self.out.mkdir(parents=True, exist_ok=True)
+                _write_json(path, self.manifest)
+
+    def _check(self, have, want):
+        sweep_have = have.get("files", {}).get("sweep", {})
+        sweep_want = want["files"].get("sweep", {})
+        if sweep_have.get("sha256") != sweep_want.get("sha256"):
+            raise ResumeError(
+                f"refusing to resume {self.out}: it was started from sweep file {sweep_have.get('path')} "
+                f"(sha256 {str(sweep_have.get('sha256'))[:12]}...), but {sweep_want.get('path')} now hashes to "
+                f"{str(sweep_want.get('sha256'))[:12]}...; the sweep file changed. Restore it, or run the new "
+                "file into another --out folder"
+            )
+        base_have, base_want = have.get("files", {}).get("base"), want["files"].get("base")
+        if (base_have or {}).get("sha256") != (base_want or {}).get("sha256"):
+            raise ResumeError(
+                f"refusing to resume {self.out}: its base scenario changed "
+                f"({(base_have or {}).get('path')} -> {(base_want or {}).get('path')}, different contents); "
+                "run into another --out folder"
+            )
+        for key in _IDENTITY:
+            if have.get(key) != want[key]:
+                raise ResumeError(
+                    f"refusing to resume {self.out}: manifest {key} = {have.get(key)!r}, this run has {want[key]!r}; "
+                    "rows would not be comparable. Run into another --out folder"
+                )
+
+    # ---- chunks
+    def chunk_path(self, case: str, controller: str, k: int) -> Path:
+        return self.out / "chunks" / f"{case}.{controller}.{k:05d}.npz"
+
+    def has_chunk(self, case, controller, k) -> bool:
+        return self.chunk_path(case, controller, k).exists()
+
+    def write_chunk(self, case, controller, k, rows: dict):
+        if self.writer:
+            atomic_write(self.chunk_path(case, controller, k), lambda tmp: np.savez(tmp, **rows))
+
+    def read_chunk(self, case, controller, k) -> dict:
+        with np.load(self.chunk_path(case, controller, k)) as f:
+            return {key: f[key] for key in f.files}
+
+    def chunks(self):
+        """(case, controller, k, start, stop) of every chunk, in table order."""
+        for case, controller in self.spec.units():
+            for k, start in enumerate(range(0, case.n, self.spec.chunk)):
+                yield case, controller, k, start, min(start + self.spec.chunk, case.n)
+
+    # ---- trajectories
+    def trajectory_path(self, case, controller) -> Path:
+        return self.out / "trajectories" / f"{case}.{controller}.npz"
+
+    def write_trajectories(self, case, controller, data: dict):
+        if self.writer:
+            atomic_write(self.trajectory_path(case, controller), lambda tmp: np.savez(tmp, **data))
+
+    # ---- the table
+    def rows(self) -> dict:
+        """Every row, from the chunks, as columns (numpy arrays; status as strings)."""
+        parts = []
+        for case, controller, k, start, stop in self.chunks():
+            c = self.read_chunk(case.name, controller, k)
+            if not np.array_equal(c["index"], np.arange(start, stop)):
+                raise ResumeError(f"{self.chunk_path(case.name, controller, k)}: holds other indices than expected")
+            c["case"] = np.full(stop - start, case.name)
+            c["controller"] = np.full(stop - start, controller)
+            c["seed"] = np.full(stop - start, self.spec.seed)
+            parts.append(c)
+        cols = {key: np.concatenate([p[key] for p in parts]) for key in COLUMNS if key != "status"}
+        cols["status"] = np.array(STATUSES)[np.concatenate([p["status"] for p in parts])]
+        return {key: cols[key] for key in COLUMNS}
+
+    def write_table(self, rows: dict) -> Path:
+        path = self.out / "rollouts.csv"
+        if self.writer:
+            text = table_csv(rows)
+            atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+        return path
+
+
+def _cell(key, v) -> str:
+    if key in BOOLS:
+        return "True" if v else "False"
+    if key in INTS:
+        return str(int(v))
+    if isinstance(v, str | np.str_):
+        return str(v)
+    return repr(float(v))  # shortest round-trip form: the csv holds the exact float64
+
+
+def table_csv(rows: dict) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(COLUMNS)
+    n = len(rows["index"])
+    for i in range(n):
+        w.writerow([_cell(k, rows[k][i]) for k in COLUMNS])
+    return buf.getvalue()
+
+
+def read_table(path) -> dict:
+    """rollouts.csv back as columns (floats, ints, bools, strings)."""
+    with open(path, newline="") as f:
+        r = csv.reader(f)
+        header = next(r)
+        data = list(r)
+    cols = {}
+    for j, key in enumerate(header):
+        raw = [row[j] for row in data]
+        if key in BOOLS:
+            cols[key] = np.array([x == "True" for x in raw])
+        elif key in INTS:
+            cols[key] = np.array([int(x) for x in raw], dtype=np.int64)
+        elif key in ("case", "controller", "status"):
+            cols[key] = np.array(raw)
+        else:
+            cols[key] = np.array([float(x) for x in raw])
+    return cols

@@ -1,0 +1,306 @@
+"""Batch sweeps (issue 3): determinism over chunk sizes, devices and crashes;
+failures as data; agreement with single runs; sweep-file validation."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxadapt import TwoLinkArm, arm_truth
+from jaxadapt.cli import main as cli_main
+from jaxadapt.run import run
+from jaxadapt.scenario import ScenarioError, from_dict
+from jaxadapt.sweep import (
+    ResumeError,
+    Store,
+    draw,
+    from_spec_dict,
+    load_spec,
+    read_table,
+    run_sweep,
+    sample_scenario_toml,
+    wilson,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+FIG5 = REPO / "jaxadapt" / "scenarios" / "fig5.toml"
+
+# every in-process sweep below shares one compiled program: same horizon, save
+# times, integrator and lanes
+SWEEP = """\
+[sweep]
+base = "{base}"
+n = 9
+seed = 11
+chunk = {chunk}
+lanes = 4
+controllers = ["adaptive", "frozen"]
+
+[sample]
+q0 = "uniform"
+q0_low = ["-pi/3", "-pi/3"]
+q0_high = ["pi/3", "pi/3"]
+percent = 30
+spread_K = 0.002
+
+[scenario.simulation]
+t1 = 2.0
+save_dt = 0.05
+"""
+
+
+def write_sweep(folder: Path, chunk: int, name="s.toml") -> Path:
+    path = folder / name
+    path.write_text(SWEEP.format(base=FIG5.as_posix(), chunk=chunk))
+    return path
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The reference table: chunk 64 (one chunk per controller), one device."""
+    folder = tmp_path_factory.mktemp("ref")
+    run_sweep(load_spec(write_sweep(folder, 64)), folder / "out", progress=False, plots=False)
+    return (folder / "out" / "rollouts.csv").read_text()
+
+
+def test_reference_table_shape(reference, tmp_path):
+    rows = read_table(_write(tmp_path / "r.csv", reference))
+    assert len(rows["index"]) == 18
+    assert list(rows["controller"]) == ["adaptive"] * 9 + ["frozen"] * 9
+    assert np.array_equal(rows["index"], np.tile(np.arange(9), 2))
+    # the two controllers see the same samples (a paired comparison)
+    for key in ("q1_0", "q2_0", "L1", "L2", "M1", "M2", "dK0"):
+        assert np.array_equal(rows[key][:9], rows[key][9:])
+    assert np.all(np.abs(rows["L1"] / 1.0 - 1) <= 0.3) and np.ptp(rows["L1"]) > 0.1
+    assert np.all(np.abs(rows["q1_0"]) <= math.pi / 3)
+    assert np.all(rows["dK0"] > 0) and np.all(rows["dB_hat0"] == 0)
+    assert set(rows["status"]) <= {"ok", "diverged", "max_steps"}
+    # frozen: B_hat stays at the nominal model's, so its final error is the model error
+    sc = from_dict(tomllib.loads(FIG5.read_text()))
+    for j in np.nonzero(rows["controller"] == "frozen")[0]:
+        arm = TwoLinkArm(*(rows[k][j] for k in ("L1", "L2", "M1", "M2")))
+        _, B, _ = arm_truth(arm, sc.design.A, sc.design.C)
+        assert rows["final_B_error"][j] == pytest.approx(float(np.linalg.norm(sc.initial.B_hat - B)), rel=1e-12)
+
+
+def _write(path, text):
+    path.write_text(text)
+    return path
+
+
+def test_chunk_size_does_not_change_rows(reference, tmp_path):
+    run_sweep(load_spec(write_sweep(tmp_path, 7)), tmp_path / "out", progress=False, plots=False)
+    assert (tmp_path / "out" / "rollouts.csv").read_text() == reference
+    assert len(list((tmp_path / "out" / "chunks").glob("*.npz"))) == 4  # 2 chunks x 2 controllers
+
+
+def test_resume_after_crash_gives_identical_table(reference, tmp_path, monkeypatch):
+    spec = load_spec(write_sweep(tmp_path, 4))
+    out = tmp_path / "out"
+    real_write = Store.write_chunk
+    written = []
+
+    def crash_after_three(self, *args):
+        if len(written) == 3:
+            raise KeyboardInterrupt  # a kill between chunks
+        real_write(self, *args)
+        written.append(args)
+
+    monkeypatch.setattr(Store, "write_chunk", crash_after_three)
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(spec, out, progress=False, plots=False)
+    monkeypatch.setattr(Store, "write_chunk", real_write)
+    assert len(list((out / "chunks").glob("*.npz"))) == 3 and not (out / "rollouts.csv").exists()
+    # a kill during a write leaves only a temporary file, which is not a chunk
+    (out / "chunks" / ".default.frozen.00000.npz.abc123.npz").write_bytes(b"half a file")
+    with pytest.raises(ResumeError, match="--resume"):
+        run_sweep(spec, out, progress=False, plots=False)
+    run_sweep(spec, out, resume=True, progress=False, plots=False)
+    assert (out / "rollouts.csv").read_text() == reference
+
+
+def _cli(args, env_extra=None, prefix=(), **kw):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", **(env_extra or {})}
+    code = "import sys; from jaxadapt.cli import main; sys.exit(main(sys.argv[1:]))"
+    return subprocess.Popen([*prefix, sys.executable, "-c", code, *args], env=env, cwd=REPO, text=True, **kw)
+
+
+def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_path):
+    """A sweep sharded over 2 host devices is killed (SIGKILL) once its first chunks
+    exist; resumed here on 1 device it completes to the 1-device reference table,
+    so the 2-device chunks are row-for-row identical to 1-device ones (the whole
+    table on a 2-device mesh is compared in test_sweep_multihost.py)."""
+    path = write_sweep(tmp_path, 1)  # 18 chunks: plenty left when the third appears
+    out = tmp_path / "out"
+    flags = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    with open(tmp_path / "stdout", "w") as so, open(tmp_path / "stderr", "w") as se:
+        # niced, so that this process's polling is not starved on a busy machine
+        proc = _cli(
+            ["sweep", str(path), "--out", str(out), "--devices", "2"], flags, stdout=so, stderr=se,
+            prefix=("nice", "-n", "19"),
+        )  # fmt: skip
+        try:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 240 and proc.poll() is None:
+                if len(list((out / "chunks").glob("*.npz"))) >= 3:
+                    break
+                time.sleep(0.005)
+            finished = proc.poll() is not None
+            proc.kill()
+        finally:
+            proc.kill()
+            proc.wait()
+    assert not finished, "the sweep ended before it could be killed: " + (tmp_path / "stderr").read_text()[-3000:]
+    n_before = len(list((out / "chunks").glob("*.npz")))
+    assert 3 <= n_before < 18 and not (out / "rollouts.csv").exists()
+    assert "2 device(s)" in (tmp_path / "stdout").read_text()
+    assert "rollout" in (tmp_path / "stderr").read_text()  # the progress bar
+    assert json.loads((out / "manifest.json").read_text())["lanes"] == 4
+    run_sweep(load_spec(path), out, resume=True, progress=False, plots=False)
+    assert (out / "rollouts.csv").read_text() == reference
+
+
+def test_unstable_sample_is_data_and_rows_match_single_runs(tmp_path):
+    """q(0) = (2.5, 2.5) falls: recorded as "diverged" (stopped early); the other
+    rows equal `jaxadapt.run.run` of the same samples, written as scenario files."""
+    raw = tomllib.loads(SWEEP.format(base=FIG5.as_posix(), chunk=64))
+    raw["sweep"].pop("n")
+    raw["sample"] = {"q0": "points", "q0_points": [[0.3, -0.2], [2.5, 2.5], [-0.5, 0.4]], "percent": 20, "spread_K": 0.002}
+    spec = from_spec_dict(raw, ".")
+    run_sweep(spec, tmp_path / "out", progress=False, plots=False)
+    rows = read_table(tmp_path / "out" / "rollouts.csv")
+    case = spec.cases[0]
+    assert list(rows["status"]) == ["ok", "diverged", "ok"] * 2
+    bad = rows["status"] == "diverged"
+    assert np.all(rows["t_final"][bad] < 1.5) and np.all(~rows["settled"][bad])
+    assert np.all(rows["num_steps"][bad] < rows["num_steps"][~bad].max() * 3)
+    for j in range(len(rows["index"])):
+        controller, i = rows["controller"][j], int(rows["index"][j])
+        text = sample_scenario_toml(case, controller, draw(case.sampler, case.scenario, spec.seed, i))
+        single = run(from_dict(tomllib.loads(text))).summary
+        assert single["status"] == rows["status"][j]
+        for key, value in single.items():
+            if key in rows and key != "status":
+                np.testing.assert_allclose(rows[key][j], value, rtol=1e-9, atol=1e-12, err_msg=f"{controller} {i} {key}")
+
+
+def test_changed_sweep_file_is_refused_on_resume(tmp_path, capsys):
+    path = write_sweep(tmp_path, 4)
+    out = tmp_path / "out"
+    Store(out, load_spec(path))  # what a started sweep leaves: its manifest
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["files"]["sweep"]["sha256"] and manifest["files"]["base"]["sha256"]
+    assert manifest["jaxadapt_version"]
+    Store(out, load_spec(path), resume=True)  # unchanged: fine
+    path.write_text(path.read_text().replace("percent = 30", "percent = 20"))
+    with pytest.raises(ResumeError, match="sweep file changed"):
+        Store(out, load_spec(path), resume=True)
+    assert cli_main(["sweep", str(path), "--out", str(out), "--resume"]) == 2
+    assert "sweep file changed" in capsys.readouterr().err
+
+
+def _spec(**sections):
+    raw = {"sweep": {"n": 4}, "sample": {}}
+    for section, values in sections.items():
+        raw.setdefault(section, {}).update(values)
+    return from_spec_dict(raw, ".")
+
+
+@pytest.mark.parametrize(
+    "sections, message",
+    [
+        ({"sweep": {"sede": 1}}, r"\[sweep\] sede: unknown key"),
+        ({"sample": {"pct": 30}}, r"\[sample\] pct: unknown key"),
+        ({"sample": {"percent": -5}}, r"\[sample\] percent: must be non-negative"),
+        ({"sample": {"percent": 120}}, r"\[sample\] percent: must be below 100"),
+        ({"sample": {"spread_K": -0.1}}, r"\[sample\] spread_K: must be non-negative"),
+        ({"sample": {"q0": "grid", "q0_low": [-1, -1], "q0_high": [1, 1], "q0_num": [0, 41]}}, r"\[sample\] q0_num\[0\]: empty grid"),
+        ({"sample": {"q0": "points", "q0_points": []}}, r"\[sample\] q0_points: empty"),
+        ({"sample": {"q0": "grid", "q0_low": [-1, -1], "q0_num": 3}}, r"\[sample\] q0_high: required"),
+        ({"sample": {"q0": "uniform", "q0_low": ["-pi/2", 0], "q0_high": ["pie", 1]}}, r"\[sample\] q0_high\[0\]: cannot read"),
+        ({"sample": {"q0": "uniform", "q0_low": [1, 1], "q0_high": [0, 2]}}, r"\[sample\] q0_high: must not be below"),
+        ({"sample": {"parameters": ["L3"]}}, r"\[sample\] parameters"),
+        ({"sweep": {"controllers": ["adaptive", "fixed"]}}, r"\[sweep\] controllers"),
+        ({"sweep": {"chunk": 0}}, r"\[sweep\] chunk: must be positive"),
+        ({"sweep": {"n": 5}, "sample": {"q0": "points", "q0_points": [[0, 0]]}}, r"\[sweep\] n: q0 = 'points' defines 1"),
+        ({"scenario": {"plant": {"L1": -1.0}}}, r"\[scenario\] \[plant\] L1: must be positive"),
+        ({"scenario": {"plant": {"L9": 1.0}}}, r"\[scenario\] \[plant\] L9: unknown key"),
+        ({"scenario": {"random_init": {"spread_K": 0.1}}}, r"use \[sample\] spread_B_hat"),
+        ({"cases": {"a b": {}}}, r"\[cases.a b\]: case names"),
+        ({"cases": {"p": {"sample": {"percent": -1}}}}, r"\[cases.p.sample\].* percent: must be non-negative"),
+        ({"cases": {"p": {"scenario": {"plant": {"M2": 0}}}}}, r"\[cases.p.scenario\].*\[plant\] M2: must be positive"),
+        ({"extra": {}}, r"unknown section \[extra\]"),
+    ],
+)
+def test_bad_sweep_files_name_the_field(sections, message):
+    with pytest.raises(ScenarioError, match=message):
+        _spec(**sections)
+
+
+def test_n_required_and_missing_base(tmp_path):
+    with pytest.raises(ScenarioError, match=r"\[sweep\] n: required"):
+        from_spec_dict({"sample": {"q0": "uniform", "q0_low": [0, 0], "q0_high": [1, 1]}})
+    with pytest.raises(ScenarioError, match=r"\[sweep\] base: no such file"):
+        from_spec_dict({"sweep": {"n": 1, "base": "nope.toml"}}, tmp_path)
+
+
+def test_grid_order_angles_and_frozen_design():
+    spec = from_spec_dict(
+        {"sweep": {"controllers": ["adaptive", "frozen"]},
+         "sample": {"q0": "grid", "q0_low": ["-pi/2", "-pi/4"], "q0_high": ["pi/2", "2*pi/8"], "q0_num": [3, 2]}}
+    )  # fmt: skip
+    case = spec.cases[0]
+    assert case.n == 6 and spec.total == 12
+    grid = np.asarray(case.sampler.q0_grid)
+    np.testing.assert_allclose(grid[:, 0], np.repeat([-math.pi / 2, 0, math.pi / 2], 2))  # q1 slowest
+    np.testing.assert_allclose(grid[:, 1], np.tile([-math.pi / 4, math.pi / 4], 3))
+    from jaxadapt.sweep import controller_design
+
+    frozen = controller_design(case.scenario.design, "frozen")
+    assert float(frozen.gamma_theta) == float(frozen.gamma_k) == float(frozen.sigma0) == 0.0
+    assert float(case.scenario.design.gamma_k) == 1.0
+    # the sweep sizes max_steps to the horizon (500 steps per simulated second)
+    assert case.scenario.integrator.max_steps == 10_000
+
+
+def test_wilson_interval():
+    lo, hi = wilson(0, 10)
+    assert lo == 0 and hi == pytest.approx(0.27753, abs=1e-5)
+    lo, hi = wilson(5, 10)
+    assert (lo, hi) == (pytest.approx(0.23659, abs=1e-5), pytest.approx(0.76341, abs=1e-5))
+    lo, hi = wilson(9990, 10000)
+    assert lo == pytest.approx(0.998162, abs=1e-5) and hi == pytest.approx(0.999457, abs=1e-5)
+
+
+def test_grid_sweep_summary_and_plots(tmp_path):
+    raw = tomllib.loads(SWEEP.format(base=FIG5.as_posix(), chunk=64))
+    raw["sweep"].pop("n")
+    raw["sweep"]["trajectories"] = 2
+    raw["sample"] = {"q0": "grid", "q0_low": [-0.3, -0.3], "q0_high": [0.3, 2.5], "q0_num": [2, 2]}
+    raw["cases"] = {"nominal": {}, "perturbed": {"scenario": {"plant": {"L1": 0.7, "L2": 1.3, "M1": 1.3, "M2": 0.7}}}}
+    spec = from_spec_dict(raw, ".")
+    summary = run_sweep(spec, tmp_path / "out", progress=False)
+    rows = read_table(tmp_path / "out" / "rollouts.csv")
+    assert len(rows["index"]) == 16
+    assert set(rows["L1"][rows["case"] == "perturbed"]) == {0.7}
+    on_disk = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert on_disk == json.loads(json.dumps(summary))
+    for g in on_disk["groups"]:
+        m = (rows["case"] == g["case"]) & (rows["controller"] == g["controller"])
+        assert g["n"] == m.sum() == 4 and g["settled"] == rows["settled"][m].sum()
+        assert sum(g["status"].values()) == 4
+        lo, hi = g["success_wilson95"]
+        assert lo <= g["success_rate"] <= hi
+    assert {p["case"] for p in on_disk["paired"]} == {"nominal", "perturbed"}
+    for name in ("basin", "histograms", "success_by_case"):
+        png = tmp_path / "out" / "plots" / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with np.load(tmp_path / "out" / "trajectories" / "nominal.adaptive.npz") as f:
+        assert f["y"].shape == (2, len(f["t"]), 2) and np.array_equal(f["index"], [0, 1])
