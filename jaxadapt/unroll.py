@@ -30,6 +30,7 @@ plain vmapped function there.
 """
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import equinox as eqx
 import jax
@@ -37,6 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from jax.extend import core as jcore
+
+from ._types import Array, Float, Int
 
 ELEMENTWISE = frozenset(
     """add sub mul div neg max min pow integer_pow sqrt rsqrt cbrt exp exp2 log log1p expm1
@@ -179,7 +182,10 @@ def from_rows(entries: np.ndarray, dtype, n: int) -> jax.Array:
     flat = [_lift(v, dtype, (n,)) for v in entries.reshape(-1)]
     if not flat:
         return jnp.zeros((*entries.shape, n), dtype)
-    return jnp.stack(flat).reshape((*entries.shape, n))
+    groups = _stack_rows(flat)
+    if len(groups) > 1:  # materialise the groups: XLA would merge the concatenations
+        groups = lax.optimization_barrier(groups)
+    return (groups[0] if len(groups) == 1 else jnp.concatenate(groups)).reshape((*entries.shape, n))
 
 
 # ---------------------------------------------------------------- the interpreter
@@ -223,6 +229,9 @@ def _combine_with(prim):
     return combine
 
 
+_REDUCTIONS = {"reduce_max": lax.max_p, "reduce_min": lax.min_p, "reduce_or": lax.or_p, "reduce_and": lax.and_p}
+
+
 def _elementwise(eqn, ins):
     out_aval = eqn.outvars[0].aval
     shape = out_aval.shape
@@ -239,6 +248,37 @@ def _broadcast_in_dim(x, shape, dims):
     for src, dst in enumerate(dims):
         expanded[dst] = x.shape[src]
     return np.broadcast_to(x.reshape(expanded), shape)
+
+
+#: rows per stacked group when entries are materialised: XLA's CPU fusion gives up on
+#: a concatenation of more than 8 operands (one loop per row instead of one loop)
+GROUP = 8
+
+
+def _stack_rows(rows):
+    """Stack (n,) rows into one (k, n) array, group by group."""
+    groups = [jnp.stack(rows[i : i + GROUP]) for i in range(0, len(rows), GROUP)]
+    return groups
+
+
+def _barrier(ins):
+    """Materialise the traced entries behind `lax.optimization_barrier` (a fusion
+    boundary); known constants stay known."""
+    entries = [v for x in ins for v in x.reshape(-1) if not _is_const(v)]
+    if not entries:
+        return list(ins)
+    n = _shape(entries)
+    dtype = jnp.result_type(*entries)
+    groups = lax.optimization_barrier(_stack_rows([_lift(v, dtype, n) for v in entries]))
+    rows = iter([row for g in groups for row in g])
+    outs = []
+    for x in ins:
+        out = _obj(x.shape)
+        for idx in np.ndindex(x.shape):
+            v = x[idx]
+            out[idx] = v if _is_const(v) else next(rows).astype(v.dtype)
+        outs.append(out)
+    return outs
 
 
 def _rule(eqn, ins):
@@ -279,6 +319,8 @@ def _rule(eqn, ins):
             raise NotImplementedError("unroll: dynamic_slice needs indices known at trace time")
         idx = [min(max(int(s[()]), 0), d - k) for s, d, k in zip(starts, x.shape, p["slice_sizes"])]
         return [x[tuple(slice(i, i + k) for i, k in zip(idx, p["slice_sizes"]))]]
+    if name == "optimization_barrier":
+        return _barrier(ins)
     if name == "concatenate":
         return [np.concatenate(ins, axis=p["dimension"])]
     if name == "stack":
@@ -291,8 +333,8 @@ def _rule(eqn, ins):
         return [to_rows(np.broadcast_to(values, shape), False)]
     if name == "reduce_sum":
         return [_reduce(x, tuple(p["axes"]), _sum, dtype)]
-    if name in ("reduce_max", "reduce_min"):
-        return [_reduce(x, tuple(p["axes"]), _combine_with(lax.max_p if name == "reduce_max" else lax.min_p), dtype)]
+    if name in _REDUCTIONS:
+        return [_reduce(x, tuple(p["axes"]), _combine_with(_REDUCTIONS[name]), dtype)]
     raise NotImplementedError(f"unroll: primitive {name!r} is not supported; use the plain vmapped function")
 
 
@@ -321,22 +363,25 @@ def evaluate(jaxpr: jcore.Jaxpr, consts: Sequence[np.ndarray], args: Sequence[np
 # ---------------------------------------------------------------- transforms
 
 
-def batch_last(fn: Callable, in_batched: Sequence[bool], n: int) -> Callable:
-    """`fn` (a per-rollout function of arrays) for a batch of `n`, in the unrolled form.
+def batch_last(fn: Callable, in_batched, n: int) -> Callable:
+    """`fn` (a per-rollout function of array pytrees) for a batch of `n`, unrolled.
 
     The returned function takes the same arguments, those flagged in `in_batched`
-    with a trailing batch axis of size `n`, and returns `fn`'s outputs (a pytree),
-    every leaf with a trailing batch axis. What `fn` closes over is a known constant
-    (if concrete) and never batched."""
+    (a pytree prefix of the arguments, one bool per argument or per leaf) with a
+    trailing batch axis of size `n`, and returns `fn`'s outputs, every leaf with a
+    trailing batch axis. What `fn` closes over is never batched, and is a known
+    constant where it is concrete."""
 
     def batched_fn(*args):
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        flags = jax.tree_util.tree_leaves(jax.tree_util.tree_broadcast(tuple(in_batched), args))
         avals = [
-            jax.ShapeDtypeStruct(a.shape[:-1] if b else jnp.shape(a), jnp.result_type(a))
-            for a, b in zip(args, in_batched)
+            jax.ShapeDtypeStruct(a.shape[:-1] if b else jnp.shape(a), jnp.result_type(a)) for a, b in zip(leaves, flags)
         ]
-        closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(*avals)
+        flat_fn = lambda *xs: fn(*jax.tree_util.tree_unflatten(treedef, xs))  # noqa: E731
+        closed, out_shape = jax.make_jaxpr(flat_fn, return_shape=True)(*avals)
         consts = [to_rows(c, False) for c in closed.consts]
-        ins = [to_rows(a, b) for a, b in zip(args, in_batched)]
+        ins = [to_rows(a, b) for a, b in zip(leaves, flags)]
         outs = evaluate(closed.jaxpr, consts, ins)
         flat = [from_rows(o, v.aval.dtype, n) for o, v in zip(outs, closed.jaxpr.outvars)]
         return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out_shape), flat)
@@ -422,3 +467,221 @@ class Unrolled(eqx.Module):
             return eqx.combine(fn, constants)(*a)
 
         return unrolled_vmap(per_rollout)(*[x for x, d in zip(leaves, dynamic) if d])
+
+
+# ---------------------------------------------------------------- a batch-last integrator
+
+
+#: iterations between refills of finished lanes in `simulate_batch`
+REFILL = 8
+
+
+class BatchRollout(eqx.Module):
+    """Final states of a batch (leading batch axis), as `simulate`'s `final`,
+    `t_final`, `status` and `num_steps` (attempted steps)."""
+
+    final: Any
+    t_final: Float[Array, " N"]
+    status: Int[Array, " N"]
+    num_steps: Int[Array, " N"]
+
+
+def _rms(tree):
+    leaves = jax.tree_util.tree_leaves(tree)
+    size = sum(x.size for x in leaves)
+    return jnp.sqrt(sum(jnp.sum(x**2) for x in leaves) / size)
+
+
+def _combine(y, h, coeffs, ks):
+    """y + h sum_j coeffs_j k_j over pytrees, skipping zero coefficients."""
+    terms = [(float(a), k) for a, k in zip(coeffs, ks) if float(a) != 0.0]
+    if not terms:
+        return y
+    return jax.tree_util.tree_map(lambda y_, *k_: y_ + h * sum(a * kk for (a, _), kk in zip(terms, k_)), y, *[k for _, k in terms])
+
+
+def _rk_step(f, tableau, t, h, y, k1):
+    """One explicit Runge-Kutta step of the tableau (diffrax's own Butcher tableaux)."""
+    # fusion boundaries around every stage (its input and its output): without them
+    # XLA inlines each stage's arithmetic into every consumer and splits the rest
+    # into hundreds of small loops
+    barrier = lax.optimization_barrier
+    ks = [k1]
+    for a, c in zip(tableau.a_lower, tableau.c):
+        ks.append(barrier(f(t + float(c) * h, barrier(_combine(y, h, a, ks)))))
+    y1 = _combine(y, h, tableau.b_sol, ks)
+    err = _combine(jax.tree_util.tree_map(jnp.zeros_like, y), h, tableau.b_error, ks)
+    return y1, err, ks[-1]
+
+
+def simulate_batch(loop, state0, t1: float, integrator=None, *, t0: float = 0.0, loop_axes=0, lanes: int | None = None):
+    """Integrate a batch of closed loops from t0 to t1 in the unrolled batch-last layout.
+
+    Up to `lanes` rollouts are integrated at once, as one state of shape `(..., lanes)`
+    per leaf; every step of the solver (the stages of `loop.vector_field`, the error
+    norm, the step-size update, the divergence test) is unrolled into arithmetic on
+    `(lanes,)` rows. Steps are per rollout: each has its own t and h and stops on its
+    own, and a lane whose rollout has finished takes the next waiting rollout, so a
+    slow rollout does not hold up the others (no slowest-member penalty) and a
+    rollout's result does not depend on the batch it is in.
+
+    The solver tableaux (`jaxadapt.simulate.SOLVERS`), the step-size rule (diffrax's
+    `PIDController` defaults: I-control, safety 0.9, factors 0.2-10, RMS norm), the
+    initial step (Hairer's rule, as diffrax) and the divergence test
+    (`jaxadapt.simulate.diverged`) are those of `simulate`, so the results agree with
+    `jax.vmap(simulate)` to the integrator's tolerance (fixed steps: to rounding).
+
+    **Arguments:**
+    - `loop`, `state0`: a batch, as `jax.vmap(simulate)` would take them (leading
+      batch axis); `loop_axes` (0 or None per leaf, a prefix of `loop`) says which
+      loop leaves are batched. Unbatched leaves that are concrete (built outside
+      `jit`) become known constants of the unrolled step: their zeros are skipped.
+    - `t1`, `t0`: the interval (static floats); `integrator`: a `jaxadapt.Integrator`.
+    - `lanes`: how many rollouts run at once (default all); a few hundred to a
+      thousand keeps a step's working set in the cache.
+
+    **Returns:** a `BatchRollout` (leading batch axis).
+    """
+    from .simulate import DIVERGED, MAX_STEPS, OK, SOLVERS, Integrator, diverged
+
+    integrator = Integrator() if integrator is None else integrator
+    leaves0 = jax.tree_util.tree_leaves(state0)
+    n = leaves0[0].shape[0]
+    L = n if lanes is None else min(int(lanes), n)
+    is_none = lambda x: x is None  # noqa: E731
+    loop_leaves, loop_def = jax.tree_util.tree_flatten(loop)
+    if loop_axes is None:
+        batched = [False] * len(loop_leaves)
+    else:
+        axes = jax.tree_util.tree_broadcast(loop_axes, loop, is_leaf=is_none)
+        batched = [a is not None for a in jax.tree_util.tree_leaves(axes, is_leaf=is_none)]
+    concrete = [not b and _is_concrete(x) for x, b in zip(loop_leaves, batched)]
+    shared = [x for x, b, c in zip(loop_leaves, batched, concrete) if not b and not c]
+    per_rollout = [jnp.moveaxis(x, 0, -1) for x, b in zip(loop_leaves, batched) if b]
+
+    def rebuild(shared_, per_):
+        s_, p_ = iter(shared_), iter(per_)
+        return jax.tree_util.tree_unflatten(
+            loop_def, [next(p_) if b else (x if c else next(s_)) for x, b, c in zip(loop_leaves, batched, concrete)]
+        )
+
+    solver = SOLVERS[integrator.solver]
+    tableau = solver.tableau
+    order = solver().order(None)
+    dtype = leaves0[0].dtype
+    fsal = bool(tableau.fsal)
+    rtol, atol = integrator.rtol, integrator.atol
+    fixed = integrator.dt is not None
+
+    def field(loop_, t, y):
+        return loop_.vector_field(t, y, None)
+
+    # ---- per-rollout pieces, unrolled below
+    def first(shared_, per_, y):
+        """f(t0, y0) and diffrax's initial step (Hairer's rule) for adaptive runs."""
+        loop_ = rebuild(shared_, per_)
+        f0 = field(loop_, t0, y)
+        fallen = diverged(loop_, y, integrator)  # as diffrax's event: tested at t0 too
+        if fixed:
+            return f0, jnp.asarray(integrator.dt, dtype), fallen
+        scale = jax.tree_util.tree_map(lambda x: atol + jnp.abs(x) * rtol, y)
+        div = lambda a: jax.tree_util.tree_map(jnp.divide, a, scale)  # noqa: E731
+        d0, d1 = _rms(div(y)), _rms(div(f0))
+        small = (d0 < 1e-5) | (d1 < 1e-5)
+        h0 = jnp.where(small, 1e-6, 0.01 * (d0 / jnp.where(small, 1.0, d1)))
+        f1 = field(loop_, t0 + h0, _combine(y, h0, [1.0], [f0]))
+        d2 = _rms(div(jax.tree_util.tree_map(jnp.subtract, f1, f0))) / h0
+        max_d = jnp.maximum(d1, d2)
+        h1 = jnp.where(max_d <= 1e-15, jnp.maximum(1e-6, h0 * 1e-3), (0.01 / max_d) ** (1 / order))
+        return f0, jnp.minimum(100 * h0, h1), fallen
+
+    def attempt(shared_, per_, tprev, tnext, y, k1, running):
+        """One step attempt; members not `running` keep their values."""
+        loop_ = rebuild(shared_, per_)
+        h = tnext - tprev
+        if not fsal:
+            k1 = lax.optimization_barrier(field(loop_, tprev, y))
+        y1, err, k_last = _rk_step(lambda t, x: field(loop_, t, x), tableau, tprev, h, y, k1)
+        if fixed:
+            keep = running
+            dt_next = h
+        else:
+            nan = jnp.any(jnp.stack([jnp.any(jnp.isnan(x)) for x in jax.tree_util.tree_leaves(y1)]))
+            y1c = jax.tree_util.tree_map(lambda a, b: jnp.where(nan, a, b), y, y1)
+            scaled = _rms(jax.tree_util.tree_map(
+                lambda e, a, b: e / (atol + jnp.maximum(jnp.abs(a), jnp.abs(b)) * rtol), err, y, y1c))
+            keep = (scaled < 1) & running
+            factor = jnp.clip(0.9 * (1 / scaled) ** (1 / order), jnp.where(keep, 1.0, 0.2), jnp.where(keep, 10.0, 0.9))
+            dt_next = h * factor
+        stop = keep & diverged(loop_, y1, integrator)
+        sel = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(keep, u, v), a, b)  # noqa: E731
+        return sel(y1, y), (sel(k_last, k1) if fsal else k1), keep, stop, dt_next
+
+    n_shared = [False] * len(shared)
+    n_per = [True] * len(per_rollout)
+    first_bl = batch_last(first, (n_shared, n_per, True), n)
+    attempt_bl = batch_last(attempt, (n_shared, n_per, True, True, True, True, True), L)
+
+    y_all = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), state0)
+    k1_all, h0_all, fallen_all = first_bl(shared, per_rollout, y_all)
+    status_all = jnp.where(fallen_all, DIVERGED, -1).astype(jnp.int32)
+    t1_floor = np.asarray(t1, dtype)
+    for _ in range(100):
+        t1_floor = np.nextafter(t1_floor, -np.inf)
+    t1_floor = float(t1_floor)
+    num = int(np.ceil((t1 - t0) / np.nextafter(np.asarray(integrator.dt, dtype), np.inf))) if fixed else 0
+    tnext_all = jnp.minimum(t0 + h0_all, t1)
+    sources = (per_rollout, y_all, k1_all, tnext_all, status_all)
+
+    def take(idx):
+        return jax.tree_util.tree_map(lambda x: x[..., idx], sources)
+
+    def put(buffers, idx, values):
+        return jax.tree_util.tree_map(lambda b, v: b.at[..., idx].set(v, mode="drop"), buffers, values)
+
+    lane_per, lane_y, lane_k1, lane_tnext, lane_status = take(jnp.arange(L))
+    zeros_i = jnp.zeros((L,), jnp.int32)
+    outputs = (y_all, jnp.zeros((n,), dtype), jnp.zeros((n,), jnp.int32), jnp.zeros((n,), jnp.int32))
+    carry = (jnp.asarray(0), jnp.arange(L), jnp.full((L,), t0, dtype), lane_tnext, lane_y, lane_k1, lane_per, lane_status, zeros_i,
+             jnp.asarray(L), outputs)  # fmt: skip
+
+    def cond(c):
+        return jnp.any(c[1] >= 0)
+
+    def body(c):
+        it, idx, tprev, tnext, y, k1, per_, status, steps, next_src, outputs = c
+        running = status < 0
+        y, k1, keep, stop, dt_next = attempt_bl(shared, per_, tprev, tnext, y, k1, running)
+        steps = steps + running
+        if fixed:
+            new_tprev = tnext
+            new_tnext = t0 + (t1 - t0) * ((steps + 1).astype(dtype) / num)
+            new_tnext = jnp.where(new_tnext > t1_floor, t1, new_tnext)
+        else:
+            new_tprev = jnp.minimum(jnp.where(keep, tnext, tprev), t1)
+            new_tnext = new_tprev + dt_next
+            new_tnext = jnp.where(new_tnext > t1_floor, jnp.where(keep, t1, new_tprev + 0.5 * (t1 - new_tprev)), new_tnext)
+        tprev = jnp.where(running, new_tprev, tprev)
+        tnext = jnp.where(running, new_tnext, tnext)
+        status = jnp.where(stop, DIVERGED, jnp.where(running & (tprev >= t1), OK, status))
+        status = jnp.where((status < 0) & (steps >= integrator.max_steps), MAX_STEPS, status)
+        done = (status >= 0) & (idx >= 0)
+
+        def refill(args):
+            idx, tprev, tnext, y, k1, per_, status, steps, next_src, outputs = args
+            outputs = put(outputs, jnp.where(done, idx, n), (y, tprev, status, steps))
+            new = next_src + jnp.cumsum(done) - 1
+            fresh = done & (new < n)
+            src_per, src_y, src_k1, src_tnext, src_status = take(jnp.where(fresh, new, 0))
+            pick = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(fresh, u, v), a, b)  # noqa: E731
+            return (jnp.where(done, jnp.where(fresh, new, -1), idx), jnp.where(fresh, t0, tprev),
+                    jnp.where(fresh, src_tnext, tnext), pick(src_y, y), pick(src_k1, k1), pick(src_per, per_),
+                    jnp.where(fresh, src_status, status), jnp.where(fresh, 0, steps), next_src + jnp.sum(done), outputs)  # fmt: skip
+
+        args = (idx, tprev, tnext, y, k1, per_, status, steps, next_src, outputs)
+        # refill every REFILL-th iteration: a finished lane idles a few attempts at most
+        return it + 1, *lax.cond((it % REFILL == 0) & jnp.any(done), refill, lambda a: a, args)
+
+    outputs = lax.while_loop(cond, body, carry)[-1]
+    y_out, t_out, status_out, steps_out = outputs
+    return BatchRollout(jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), y_out), t_out, status_out, steps_out)

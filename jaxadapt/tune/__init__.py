@@ -1,8 +1,17 @@
 """Gradient-based tuning of the design constants through the rollout (issue 4).
 
-`params` (the parametrisations), `objective` (the robust cost), `train` (the optax
-loop with checkpoints), `validate` (the held-out check), `cli` (`jaxadapt tune`).
+`params` (the parametrisations), `objective` (the robust cost), `config` (tune
+files), `train` (the optax loop with checkpoints), `validate` (the held-out
+check), `cli` (`jaxadapt tune`). docs/tuning.md explains the choices.
 """
 
-from .objective import Batch as Batch, Objective as Objective, batch_loss as batch_loss, make_batch as make_batch
-from .params import Frame as Frame, Tunable as Tunable, filter_spec as filter_spec, tunable_from_scenario as tunable_from_scenario
+from .config import Problem as Problem
+from .config import load_problem as load_problem
+from .objective import Batch as Batch
+from .objective import Objective as Objective
+from .objective import batch_loss as batch_loss
+from .objective import make_batch as make_batch
+from .params import Frame as Frame
+from .params import Tunable as Tunable
+from .params import filter_spec as filter_spec
+from .params import tunable_from_scenario as tunable_from_scenario

@@ -25,6 +25,7 @@ gradient is zero unless the weight is positive and the margin is violated.
 import math
 from typing import NamedTuple
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -42,28 +43,33 @@ from .params import Tunable
 _TINY = 1e-300
 
 
-class Objective(eqx.Module):
-    """Settings of the tuning objective (module docstring)."""
+def _weight(default):
+    return eqx.field(converter=lambda x: jnp.asarray(x, dtype=float), default=default)
 
-    rho: float = eqx.field(static=True, default=1e-4)
+
+class Objective(eqx.Module):
+    """Settings of the tuning objective (module docstring). The weights are arrays,
+    so changing them does not recompile; `cvar_alpha` fixes the CVaR's size and is static."""
+
+    rho: Array = _weight(1e-4)
+    settle_weight: Array = _weight(1.0)
+    settle_tol: Array = _weight(0.05)
+    settle_window: Array = _weight(0.2)
+    fall_weight: Array = _weight(10.0)
+    cost_cap: Array = _weight(10.0)
+    certificate_weight: Array = _weight(0.0)
     cvar_alpha: float = eqx.field(static=True, default=0.0)
-    settle_weight: float = eqx.field(static=True, default=1.0)
-    settle_tol: float = eqx.field(static=True, default=0.05)
-    settle_window: float = eqx.field(static=True, default=0.2)
-    fall_weight: float = eqx.field(static=True, default=10.0)
-    cost_cap: float = eqx.field(static=True, default=10.0)
-    certificate_weight: float = eqx.field(static=True, default=0.0)
 
     def __check_init__(self):
         for name in ("rho", "settle_weight", "fall_weight", "certificate_weight"):
-            if not getattr(self, name) >= 0:
+            if not float(getattr(self, name)) >= 0:
                 raise ValueError(f"{name}: must be non-negative, got {getattr(self, name)}")
         for name in ("settle_tol", "cost_cap"):
-            if not getattr(self, name) > 0:
+            if not float(getattr(self, name)) > 0:
                 raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
         if not 0 <= self.cvar_alpha < 1:
             raise ValueError(f"cvar_alpha: must be in [0, 1), got {self.cvar_alpha}")
-        if not 0 < self.settle_window <= 1:
+        if not 0 < float(self.settle_window) <= 1:
             raise ValueError(f"settle_window: must be in (0, 1], got {self.settle_window}")
 
 
@@ -139,35 +145,54 @@ def _trace(loop: ClosedLoop, design: Design):
     return f
 
 
+def adjoint(integrator: Integrator) -> diffrax.RecursiveCheckpointAdjoint:
+    """Reverse mode through the solve, checkpointing every step (memory: `max_steps`
+    copies of the loop's carry per rollout, so size `max_steps` to the horizon).
+
+    Why not diffrax's default (about sqrt(2 max_steps) checkpoints, recomputing the
+    rest): with equinox 0.13.8 / diffrax 0.7.2 under `jit`, when the terminating event
+    stops a solve early, that schedule silently drops the cotangent of some saved
+    values (their gradient comes back exactly zero; `tests/test_tune.py` checks the
+    gradient of a batch with a falling rollout against finite differences). Storing
+    every step takes the schedule's special case, which is exact, and also avoids
+    the recomputation."""
+    return diffrax.RecursiveCheckpointAdjoint(checkpoints=integrator.max_steps)
+
+
 def _trapezoid(ts, f, valid):
     w = valid[1:] & valid[:-1]
     return jnp.sum(jnp.where(w, 0.5 * (f[1:] + f[:-1]) * jnp.diff(ts), 0.0))
+
+
+def cost_from_trace(ts, trace: dict, valid, status, t_final, objective: Objective) -> dict:
+    """The parts of one rollout's cost (module docstring) from its saved y, u and margin."""
+    o = objective
+    horizon = ts[-1] - ts[0]
+    y2 = jnp.sum(trace["y"] ** 2, -1)
+    track = _trapezoid(ts, y2 + o.rho * jnp.sum(trace["u"] ** 2, -1), valid)
+    window = ts >= ts[-1] - o.settle_window * horizon
+    z = y2 / o.settle_tol**2
+    settle = jnp.sum(jnp.where(window, jnp.where(valid, z / (1 + z), 1.0), 0.0)) / jnp.sum(window)
+    fall = jnp.where(status == OK, 0.0, (ts[-1] - t_final) / horizon)
+    cost = o.cost_cap * jnp.tanh((track + o.settle_weight * settle) / o.cost_cap) + o.fall_weight * fall
+    out = {"cost": cost, "track": track, "settle": settle, "fall": fall}
+    if "margin" in trace:
+        out["certificate"] = _trapezoid(ts, jnp.maximum(0.0, -trace["margin"]), valid) / horizon
+    return out
 
 
 def rollout_cost(
     tunable: Tunable, plant, initial: Initial, K_factor, ts, integrator: Integrator, objective: Objective,
     switch: str | None = None,
 ) -> dict:
-    """The parts of one rollout's cost (module docstring), with its status and t_f."""
+    """One rollout from the tuned constants: its cost parts, status and t_f."""
     design = tunable.design(switch)
     initial = initial._replace(K=tunable.initial_gain(K_factor, design.A_m))
     loop = make_loop(plant, design)
-    r = simulate(loop, initial_state(loop, initial), ts, integrator, saveat_fn=_trace(loop, design))
-    tr, valid, o = r.states, r.valid, objective
-    horizon = ts[-1] - ts[0]
-    y2 = jnp.sum(tr["y"] ** 2, -1)
-    track = _trapezoid(ts, y2 + o.rho * jnp.sum(tr["u"] ** 2, -1), valid)
-    window = ts >= ts[-1] - o.settle_window * horizon
-    z = y2 / o.settle_tol**2
-    settle = jnp.sum(jnp.where(window, jnp.where(valid, z / (1 + z), 1.0), 0.0)) / jnp.sum(window)
-    fall = jnp.where(r.status == OK, 0.0, (ts[-1] - r.t_final) / horizon)
-    cost = o.cost_cap * jnp.tanh((track + o.settle_weight * settle) / o.cost_cap) + o.fall_weight * fall
-    certificate = _trapezoid(ts, jnp.maximum(0.0, -tr["margin"]), valid) / horizon
-    return {
-        "cost": cost, "track": track, "settle": settle, "fall": fall, "certificate": certificate,
-        "status": r.status, "t_final": r.t_final, "final_max_abs_y": jnp.max(jnp.abs(r.final["y"])),
-        "num_steps": r.num_steps,
-    }
+    r = simulate(loop, initial_state(loop, initial), ts, integrator, saveat_fn=_trace(loop, design), adjoint=adjoint(integrator))
+    out = cost_from_trace(ts, r.states, r.valid, r.status, r.t_final, objective)
+    out.update(status=r.status, t_final=r.t_final, final_max_abs_y=jnp.max(jnp.abs(r.final["y"])), num_steps=r.num_steps)
+    return out
 
 
 def aggregate(costs: Float[Array, " N"], alpha: float):
@@ -185,7 +210,5 @@ def batch_loss(
     parts = jax.vmap(
         lambda p, i, f: rollout_cost(tunable, p, i, f, ts, integrator, objective, switch)
     )(batch.plant, batch.initial, batch.K_factor)
-    loss = aggregate(parts["cost"], objective.cvar_alpha)
-    if objective.certificate_weight > 0:
-        loss = loss + objective.certificate_weight * jnp.mean(parts["certificate"])
+    loss = aggregate(parts["cost"], objective.cvar_alpha) + objective.certificate_weight * jnp.mean(parts["certificate"])
     return loss, parts

@@ -9,7 +9,7 @@ by clipping:
     Q               = n (L L^T + eps I) / tr(L L^T + eps I),  L = tril(r)    (Q > 0, tr Q = n)
     mu              = mu_sup(A_m, Q) (eps + (1 - 2 eps) sigmoid(r))          (0 < mu < mu_sup)
     gamma_theta, gamma_k, sigma0, K0 = s (softplus(r) + eps)                 (positive)
-    K(0)            = K*_nominal(A_m) (.) factor + s_K r_K                    (additive offset)
+    K(0)            = (K*_nominal(A_m) + s_K r_K) (.) factor                  (additive offset)
 
 Each positive map carries the scale `s` of its default value, so that a raw step
 of 0.1 moves the constant by about 10 % whatever its size. Q's trace is fixed
@@ -77,12 +77,38 @@ def inverse_spd_normalised(Q) -> np.ndarray:
     return np.linalg.cholesky(S - EPS * np.eye(n))
 
 
+def place_poles(A: np.ndarray, C: np.ndarray, poles) -> Float[Array, "n m"]:
+    """`jaxadapt.design.place_observer_poles` for a concrete (A, C) and traced poles
+    (the core's version reads C's structure from an array, which `jit` traces):
+    Ackermann's formula per output block, the same G0."""
+    A, C = np.asarray(A, dtype=float), np.asarray(C, dtype=float)
+    n, m = A.shape[0], C.shape[0]
+    starts = [int(np.flatnonzero(C[i])[0]) for i in range(m)] + [n]  # C checked by tunable_from_scenario
+    poles = jnp.asarray(poles)
+    G0 = jnp.zeros((n, m), poles.dtype)
+    for i in range(m):
+        a, b = starts[i], starts[i + 1]
+        Ab, k = A[a:b, a:b], b - a
+        Ob = np.stack([np.linalg.matrix_power(Ab, j)[0] for j in range(k)])  # observability matrix
+        coeffs = jnp.poly(poles[a:b]).real
+        phi = sum(c * np.linalg.matrix_power(Ab, k - j) for j, c in enumerate(coeffs))
+        G0 = G0.at[a:b, i].set(-phi @ np.linalg.solve(Ob, np.eye(k)[:, -1]))
+    return G0
+
+
+def _freeze(x) -> tuple:
+    return tuple(map(tuple, np.asarray(x, dtype=float).tolist()))
+
+
 class Frame(eqx.Module):
     """The fixed data the parametrisation needs: the observer's (A, C), the
-    nominal arm's (G, B, T) and the scales of the defaults. Never trained."""
+    nominal arm's (G, B, T) and the scales of the defaults. Never trained.
 
-    A: Float[Array, "n n"]
-    C: Float[Array, "m n"]
+    (A, C) are static (hashable tuples): pole placement needs C's structure at
+    trace time, and A, C are the designer's fixed choices."""
+
+    A_: tuple = eqx.field(static=True, converter=_freeze)
+    C_: tuple = eqx.field(static=True, converter=_freeze)
     G_nominal: Float[Array, "n m"]
     B_nominal: Float[Array, "n m"]
     T: Float[Array, "n n"]
@@ -92,6 +118,14 @@ class Frame(eqx.Module):
     K_scale: Scalar
     switch: str = eqx.field(static=True, default="continuous")
     realisation: str = eqx.field(static=True, default="reduced")
+
+    @property
+    def A(self) -> np.ndarray:
+        return np.array(self.A_)
+
+    @property
+    def C(self) -> np.ndarray:
+        return np.array(self.C_)
 
 
 class Tunable(eqx.Module):
@@ -128,7 +162,7 @@ class Tunable(eqx.Module):
         }
 
     def G0(self) -> Float[Array, "n m"]:
-        return place_observer_poles(self.frame.A, self.frame.C, self.observer_pole_values())
+        return place_poles(self.frame.A, self.frame.C, self.observer_pole_values())
 
     def A_m(self) -> Float[Array, "n n"]:
         return arm_reference_model(self.frame.T, self.reference_pole_values())
@@ -148,7 +182,7 @@ class Tunable(eqx.Module):
         A_m, Q = self.A_m(), self.Q_value()
         s = self.scalars()
         return Design(
-            A=f.A, C=f.C, G0=self.G0(), gamma_theta=s["gamma_theta"], A_m=A_m, gamma_k=s["gamma_k"],
+            A=jnp.asarray(f.A), C=jnp.asarray(f.C), G0=self.G0(), gamma_theta=s["gamma_theta"], A_m=A_m, gamma_k=s["gamma_k"],
             sigma0=s["sigma0"], K0=s["K0"], Q=Q, mu=self.mu_value(A_m, Q),
             switch=f.switch if switch is None else switch, realisation=f.realisation,
         )
@@ -159,10 +193,12 @@ class Tunable(eqx.Module):
         A_m = self.A_m() if A_m is None else A_m
         return matching_gain(f.A, f.C, f.G_nominal, f.B_nominal, A_m)[0]
 
-    def initial_gain(self, factor: Float[Array, "m n"], A_m=None) -> Float[Array, "m n"]:
-        """K(0) = K*_nominal(A_m) (.) factor + s_K K_offset; `factor` holds a sample's
-        multiplicative perturbation (ones for the nominal initialisation)."""
-        return self.nominal_gain(A_m) * factor + self.frame.K_scale * self.K_offset
+    def initial_gain(self, factor: Float[Array, "m n"] | None = None, A_m=None) -> Float[Array, "m n"]:
+        """K(0) = (K*_nominal(A_m) + s_K K_offset) (.) factor; `factor` holds a sample's
+        multiplicative perturbation (None: the nominal initialisation). This is what a
+        scenario file with `K_init` = the bracket and `[random_init]` draws."""
+        K = self.nominal_gain(A_m) + self.frame.K_scale * self.K_offset
+        return K if factor is None else K * factor
 
 
 def tunable_from_scenario(scenario, observer_poles, reference_poles, switch="continuous", realisation="reduced"):
@@ -175,12 +211,13 @@ def tunable_from_scenario(scenario, observer_poles, reference_poles, switch="con
     ref = np.asarray(reference_poles, dtype=float)
     if np.any(obs >= 0) or np.any(ref >= 0):
         raise ValueError("observer and reference poles must be negative")
+    place_observer_poles(d.A, d.C, obs)  # raises unless C has the block structure pole placement needs
     cfg_K = np.asarray(scenario.initial.K)
     frame = Frame(
-        A=d.A, C=d.C, G_nominal=jnp.asarray(G_nom), B_nominal=jnp.asarray(B_nom), T=jnp.asarray(T),
+        A_=d.A, C_=d.C, G_nominal=jnp.asarray(G_nom), B_nominal=jnp.asarray(B_nom), T=jnp.asarray(T),
         observer_scale=jnp.asarray(np.abs(obs)), reference_scale=jnp.asarray(np.abs(ref)),
         scalar_scale=jnp.asarray([float(d.gamma_theta), float(d.gamma_k), float(d.sigma0), float(d.K0)]),
-        K_scale=jnp.asarray(float(np.mean(np.abs(cfg_K))) if np.any(cfg_K) else 1.0),
+        K_scale=jnp.asarray(0.1 * float(np.mean(np.abs(cfg_K))) if np.any(cfg_K) else 1.0),
         switch=switch, realisation=realisation,
     )
     P_sup = spr_pair(d.A_m, d.C, d.Q)[2]

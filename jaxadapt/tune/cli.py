@@ -1,0 +1,70 @@
+"""`jaxadapt tune TUNE.toml --out DIR [--resume]`: train, write the tuned scenario,
+validate on held-out rollouts. The work is in `train`, `validate` and `scenario_config`."""
+
+import copy
+from pathlib import Path
+
+import numpy as np
+
+from ..run import atomic_write
+from ..scenario import load, to_toml
+from .params import Tunable
+
+TUNED = "tuned.toml"
+
+
+def scenario_config(base_config: dict, tunable: Tunable) -> dict:
+    """The base scenario's config with the tuned constants: G0 (matrix), A_m, Q, mu,
+    sigma0, K0, gammas and K_init (the centre of the random K(0))."""
+    d = tunable.design()
+    cfg = copy.deepcopy(base_config)
+    cfg["observer"].pop("poles", None)
+    cfg["observer"]["G0"] = np.asarray(d.G0)
+    cfg["observer"]["gamma"] = float(d.gamma_theta)
+    c = cfg["controller"]
+    c.update(A_m=np.asarray(d.A_m), gamma=float(d.gamma_k), sigma0=float(d.sigma0), K0=float(d.K0),
+             Q=np.asarray(d.Q), mu=float(d.mu), K_init=np.asarray(tunable.initial_gain()))
+    return cfg
+
+
+def write_tuned(out: Path, problem, tunable: Tunable):
+    """DIR/tuned.toml, checked by loading it back as a scenario."""
+    cfg = scenario_config(problem.base.config, tunable)
+    header = (f"# Tuned by `jaxadapt tune {problem.path}` from the base scenario {problem.config['problem']['base']}.\n"
+              f"# Trained leaves: {', '.join(problem.config['tunable']['train'])}.\n")
+    path = out / TUNED
+    atomic_write(path, lambda tmp: Path(tmp).write_text(header + to_toml(cfg)))
+    return load(path)
+
+
+def main(args) -> int:
+    from .config import load_problem
+    from .train import plot_history, train
+    from .validate import markdown, validate, write
+
+    problem = load_problem(args.file)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    n = problem.config["optimizer"]["iterations"]
+    b = problem.config["batch"]
+    print(f"tuning {problem.path}: {n} iterations of {b['size']} rollouts, "
+          f"{problem.config['objective']['t1']:g} s each; training {', '.join(problem.config['tunable']['train'])}",
+          flush=True)
+    result = train(problem, out, resume=args.resume)
+    if result.resumed_from:
+        print(f"resumed from iteration {result.resumed_from}")
+    plot_history(result.history, out / "loss.png", title=f"jaxadapt tune {Path(args.file).name}")
+    tuned = write_tuned(out, problem, result.tunable)
+    print(f"wrote {out / TUNED}, {out / 'history.csv'}, {out / 'loss.png'}", flush=True)
+    report = validate(problem, tuned, progress=lambda m: print(m, flush=True))
+    from .train import constants
+
+    report["default_constants"] = constants(problem.tunable)
+    report["tuned_constants"] = constants(result.tunable)
+    report["training"] = {"iterations": len(result.history),
+                          "first_loss": result.history[0]["loss"], "last_loss": result.history[-1]["loss"],
+                          "seconds": sum(r["seconds"] for r in result.history)}
+    write(report, out)
+    print(markdown(report))
+    print(f"wrote {out / 'validation.json'} and {out / 'validation.md'}")
+    return 0

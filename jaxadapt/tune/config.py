@@ -1,0 +1,262 @@
+"""Tune files (TOML): schema, defaults, validation, and the `Problem` they describe.
+
+Like scenario files, every key is listed in `SCHEMA`; an unknown section or key,
+a wrong type or an out-of-range value raises `ScenarioError` naming the field.
+"""
+
+import dataclasses
+import hashlib
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..filters import REALISATIONS
+from ..regulator import SWITCHES
+from ..scenario import Scenario, ScenarioError, load
+from ..simulate import SOLVERS, Integrator, save_times
+from ..sweep.samplers import Sampler
+from .objective import Objective, check_output_matrix
+from .params import LEAVES, Tunable, filter_spec, tunable_from_scenario
+
+REQUIRED = object()
+SCHEMA: dict[str, dict[str, Any]] = {
+    "problem": {"base": REQUIRED},
+    "tunable": {
+        "train": ["observer_poles", "reference_poles", "gamma_theta", "gamma_k", "sigma0", "K0"],
+        "observer_poles": [-3.0, -4.0, -5.0, -6.0],
+        "reference_poles": [-3.0, -3.0, -3.0, -3.0],
+    },
+    "batch": {
+        "size": 64, "seed": 1, "resample": True, "q0_low": [-0.5, -0.5], "q0_high": [0.5, 0.5],
+        "perturb": 0.3, "spread_B_hat": 0.2, "spread_G_hat": 0.2, "spread_K": 0.2,
+    },
+    "objective": {
+        "t1": 10.0, "save_dt": 0.05, "rho": 1e-4, "cvar_alpha": 0.0, "settle_weight": 1.0, "settle_tol": 0.05,
+        "settle_window": 0.2, "fall_weight": 10.0, "cost_cap": 10.0, "certificate_weight": 0.0,
+    },
+    "integrator": {
+        "solver": "tsit5", "rtol": 1e-6, "atol": 1e-8, "dt": None, "max_steps": 4000, "y_max": math.pi,
+        "state_max": 1e4, "realisation": "reduced",
+    },
+    "optimizer": {"iterations": 60, "learning_rate": 0.05, "schedule": "cosine", "warmup": 5, "clip_norm": 1.0},
+    "validate": {
+        "size": 512, "seed": 1000, "t1": None, "switches": ["continuous", "hard"], "rtol": 1e-8, "atol": 1e-10,
+        "max_steps": 100_000, "chunk": 128, "cvar_alpha": 0.8,
+    },
+}
+SCHEDULES = ("constant", "cosine")
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """A validated tune file."""
+
+    path: Path
+    config: dict  # every value, defaults filled in
+    fingerprint: str  # of the file and its base scenario: a checkpoint belongs to one problem
+    base: Scenario
+    tunable: Tunable  # the defaults, as unconstrained leaves
+    spec: Tunable  # which leaves train
+    sampler: Sampler
+    objective: Objective
+    integrator: Integrator
+    ts: np.ndarray
+
+    def batch_indices(self, iteration: int) -> np.ndarray:
+        """Indices of the training batch of `iteration` (a fresh batch each iteration
+        when `resample`, else the same one)."""
+        n = self.config["batch"]["size"]
+        start = iteration * n if self.config["batch"]["resample"] else 0
+        return np.arange(start, start + n)
+
+
+def _where(section, key):
+    return f"[{section}] {key}"
+
+
+def _number(v, where, *, positive=False, nonnegative=False, integer=False, below=None):
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ScenarioError(f"{where}: expected a number, got {v!r}")
+    if not math.isfinite(v):
+        raise ScenarioError(f"{where}: must be finite, got {v!r}")
+    if integer and int(v) != v:
+        raise ScenarioError(f"{where}: expected an integer, got {v!r}")
+    if positive and v <= 0:
+        raise ScenarioError(f"{where}: must be positive, got {v!r}")
+    if nonnegative and v < 0:
+        raise ScenarioError(f"{where}: must be non-negative, got {v!r}")
+    if below is not None and v >= below:
+        raise ScenarioError(f"{where}: must be below {below}, got {v!r}")
+    return int(v) if integer else float(v)
+
+
+def _vector(v, where, n):
+    try:
+        a = np.array(v, dtype=float)
+    except (TypeError, ValueError):
+        raise ScenarioError(f"{where}: expected {n} numbers") from None
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ScenarioError(f"{where}: expected {n} finite numbers, got {v!r}")
+    return a
+
+
+def _choice(v, where, options):
+    if v not in options:
+        raise ScenarioError(f"{where}: must be one of {list(options)}, got {v!r}")
+    return v
+
+
+def load_problem(path) -> Problem:
+    path = Path(path)
+    try:
+        text = path.read_text()
+        raw = tomllib.loads(text)
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{path}: not valid TOML ({e})") from None
+    return from_dict(raw, path.parent, path=path, text=text)
+
+
+def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
+    """Validate a tune file given as nested dicts; `base` is relative to `root`."""
+    for section, values in raw.items():
+        if section not in SCHEMA:
+            raise ScenarioError(f"unknown section [{section}] (known: {', '.join(SCHEMA)})")
+        if not isinstance(values, dict):
+            raise ScenarioError(f"[{section}]: expected a table")
+        for key in values:
+            if key not in SCHEMA[section]:
+                raise ScenarioError(f"{_where(section, key)}: unknown key (known: {', '.join(SCHEMA[section])})")
+    get = lambda s, k: raw.get(s, {}).get(k, SCHEMA[s][k])  # noqa: E731
+    cfg = {s: {} for s in SCHEMA}
+
+    base_path = get("problem", "base")
+    if base_path is REQUIRED:
+        raise ScenarioError("[problem] base: required (the base scenario file)")
+    if not isinstance(base_path, str):
+        raise ScenarioError(f"[problem] base: expected a path, got {base_path!r}")
+    resolved = (Path(root) / base_path).resolve()
+    try:
+        base = load(resolved)
+    except ScenarioError as e:
+        raise ScenarioError(f"[problem] base: {e}") from None
+    if base.nominal is None:
+        raise ScenarioError("[problem] base: tuning needs a two-link-arm scenario")
+    try:
+        check_output_matrix(base.design.C)
+    except ValueError as e:
+        raise ScenarioError(f"[problem] base: {e}") from None
+    cfg["problem"]["base"] = base_path
+
+    # ---- tunable
+    train = get("tunable", "train")
+    if not isinstance(train, list) or not all(isinstance(x, str) for x in train):
+        raise ScenarioError(f"[tunable] train: expected a list of names out of {list(LEAVES)}")
+    for name in train:
+        if name not in LEAVES:
+            raise ScenarioError(f"[tunable] train: unknown leaf {name!r} (known: {', '.join(LEAVES)})")
+    if not train:
+        raise ScenarioError("[tunable] train: name at least one leaf")
+    poles = {}
+    for key in ("observer_poles", "reference_poles"):
+        poles[key] = _vector(get("tunable", key), _where("tunable", key), 4)
+        if np.any(poles[key] >= 0):
+            raise ScenarioError(f"{_where('tunable', key)}: must be negative")
+    cfg["tunable"] = {"train": list(train), **{k: v.tolist() for k, v in poles.items()}}
+
+    # ---- integrator (training)
+    ic = cfg["integrator"]
+    ic["solver"] = _choice(get("integrator", "solver"), "[integrator] solver", sorted(SOLVERS))
+    ic["rtol"] = _number(get("integrator", "rtol"), "[integrator] rtol", positive=True)
+    ic["atol"] = _number(get("integrator", "atol"), "[integrator] atol", positive=True)
+    dt = get("integrator", "dt")
+    ic["dt"] = None if dt is None else _number(dt, "[integrator] dt", positive=True)
+    if ic["solver"] == "rk4" and ic["dt"] is None:
+        raise ScenarioError("[integrator] dt: solver 'rk4' is fixed-step and needs dt")
+    ic["max_steps"] = _number(get("integrator", "max_steps"), "[integrator] max_steps", positive=True, integer=True)
+    ic["y_max"] = _number(get("integrator", "y_max"), "[integrator] y_max", positive=True)
+    ic["state_max"] = _number(get("integrator", "state_max"), "[integrator] state_max", positive=True)
+    ic["realisation"] = _choice(get("integrator", "realisation"), "[integrator] realisation", REALISATIONS)
+    try:
+        tunable = tunable_from_scenario(base, poles["observer_poles"], poles["reference_poles"],
+                                        switch="continuous", realisation=ic["realisation"])
+    except ValueError as e:
+        raise ScenarioError(f"[tunable] {e}") from None
+
+    # ---- batch
+    bc = cfg["batch"]
+    bc["size"] = _number(get("batch", "size"), "[batch] size", positive=True, integer=True)
+    bc["seed"] = _number(get("batch", "seed"), "[batch] seed", nonnegative=True, integer=True)
+    if not isinstance(get("batch", "resample"), bool):
+        raise ScenarioError(f"[batch] resample: expected true or false, got {get('batch', 'resample')!r}")
+    bc["resample"] = get("batch", "resample")
+    lo = _vector(get("batch", "q0_low"), "[batch] q0_low", 2)
+    hi = _vector(get("batch", "q0_high"), "[batch] q0_high", 2)
+    if np.any(hi < lo):
+        raise ScenarioError("[batch] q0_high: must not be below q0_low")
+    bc["q0_low"], bc["q0_high"] = lo.tolist(), hi.tolist()
+    bc["perturb"] = _number(get("batch", "perturb"), "[batch] perturb", nonnegative=True, below=1.0)
+    for key in ("spread_B_hat", "spread_G_hat", "spread_K"):
+        bc[key] = _number(get("batch", key), f"[batch] {key}", nonnegative=True)
+    sampler = Sampler(q0_low=jnp.asarray(lo), q0_high=jnp.asarray(hi), perturb=bc["perturb"],
+                      spread_B_hat=bc["spread_B_hat"], spread_G_hat=bc["spread_G_hat"], spread_K=bc["spread_K"])
+
+    # ---- objective
+    oc = cfg["objective"]
+    oc["t1"] = _number(get("objective", "t1"), "[objective] t1", positive=True)
+    oc["save_dt"] = _number(get("objective", "save_dt"), "[objective] save_dt", positive=True)
+    if oc["save_dt"] > oc["t1"]:
+        raise ScenarioError(f"[objective] save_dt: must not exceed t1 = {oc['t1']}")
+    oc["cvar_alpha"] = _number(get("objective", "cvar_alpha"), "[objective] cvar_alpha", nonnegative=True, below=1.0)
+    for key in ("rho", "settle_weight", "fall_weight", "certificate_weight"):
+        oc[key] = _number(get("objective", key), f"[objective] {key}", nonnegative=True)
+    for key in ("settle_tol", "cost_cap"):
+        oc[key] = _number(get("objective", key), f"[objective] {key}", positive=True)
+    oc["settle_window"] = _number(get("objective", "settle_window"), "[objective] settle_window", positive=True)
+    if oc["settle_window"] > 1:
+        raise ScenarioError("[objective] settle_window: a fraction of the horizon, at most 1")
+    objective = Objective(**{k: oc[k] for k in oc if k not in ("t1", "save_dt")})
+    if oc["certificate_weight"] == 0 and any(x in train for x in ("Q", "mu")):
+        raise ScenarioError("[tunable] train: Q and mu act only through the certificate term; "
+                            "set [objective] certificate_weight > 0 or do not train them")
+
+    # ---- optimizer
+    pc = cfg["optimizer"]
+    pc["iterations"] = _number(get("optimizer", "iterations"), "[optimizer] iterations", positive=True, integer=True)
+    pc["learning_rate"] = _number(get("optimizer", "learning_rate"), "[optimizer] learning_rate", positive=True)
+    pc["schedule"] = _choice(get("optimizer", "schedule"), "[optimizer] schedule", SCHEDULES)
+    pc["warmup"] = _number(get("optimizer", "warmup"), "[optimizer] warmup", nonnegative=True, integer=True)
+    pc["clip_norm"] = _number(get("optimizer", "clip_norm"), "[optimizer] clip_norm", positive=True)
+
+    # ---- validate
+    vc = cfg["validate"]
+    vc["size"] = _number(get("validate", "size"), "[validate] size", positive=True, integer=True)
+    vc["seed"] = _number(get("validate", "seed"), "[validate] seed", nonnegative=True, integer=True)
+    if vc["seed"] == bc["seed"]:
+        raise ScenarioError("[validate] seed: must differ from [batch] seed (held-out rollouts)")
+    t1 = get("validate", "t1")
+    vc["t1"] = oc["t1"] if t1 is None else _number(t1, "[validate] t1", positive=True)
+    switches = get("validate", "switches")
+    if not isinstance(switches, list) or not switches:
+        raise ScenarioError(f"[validate] switches: expected a non-empty list out of {list(SWITCHES)}")
+    vc["switches"] = [_choice(s, "[validate] switches", SWITCHES) for s in switches]
+    vc["rtol"] = _number(get("validate", "rtol"), "[validate] rtol", positive=True)
+    vc["atol"] = _number(get("validate", "atol"), "[validate] atol", positive=True)
+    vc["max_steps"] = _number(get("validate", "max_steps"), "[validate] max_steps", positive=True, integer=True)
+    vc["chunk"] = _number(get("validate", "chunk"), "[validate] chunk", positive=True, integer=True)
+    vc["cvar_alpha"] = _number(get("validate", "cvar_alpha"), "[validate] cvar_alpha", nonnegative=True, below=1.0)
+
+    integrator = Integrator(solver=ic["solver"], rtol=ic["rtol"], atol=ic["atol"], dt=ic["dt"],
+                            max_steps=ic["max_steps"], y_max=ic["y_max"], state_max=ic["state_max"])
+    base_text = resolved.read_text()
+    fingerprint = hashlib.sha256(((text or repr(sorted(raw.items()))) + base_text).encode()).hexdigest()[:16]
+    return Problem(
+        path=Path(path) if path else Path(root), config=cfg, fingerprint=fingerprint, base=base, tunable=tunable,
+        spec=filter_spec(tunable, train), sampler=sampler, objective=objective, integrator=integrator,
+        ts=save_times(oc["t1"], oc["save_dt"]),
+    )

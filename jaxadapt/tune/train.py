@@ -1,0 +1,206 @@
+"""The optax loop: one jitted gradient of the batch objective per iteration, a
+checkpoint after every iteration (atomic, so a kill never leaves half a file),
+resume from the last checkpoint, `history.csv` and a loss curve.
+
+The expensive program (`loss_and_grad`) and the cheap optax update are jitted
+separately, at module level, with hashable static arguments: a second step, a
+second `train` call on the same problem, or a resumed run reuse the compiled
+programs (`tests/test_tune.py` counts the cache entries).
+"""
+
+import csv
+import functools
+import io
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ..run import atomic_write
+from .config import Problem
+from .objective import batch_loss, make_batch
+from .params import Tunable
+
+CHECKPOINT = "checkpoint.npz"
+HISTORY = "history.csv"
+
+
+@eqx.filter_jit
+def loss_and_grad(params, static, batch, ts, integrator, objective):
+    """(loss, per-rollout parts, gradient w.r.t. the trained leaves)."""
+
+    def f(p):
+        return batch_loss(eqx.combine(p, static), batch, ts, integrator, objective)
+
+    (loss, parts), grads = eqx.filter_value_and_grad(f, has_aux=True)(params)
+    return loss, parts, grads
+
+
+@eqx.filter_jit
+def apply_update(params, grads, opt_state, optimizer):
+    updates, opt_state = optimizer.update(grads, opt_state, params)
+    return eqx.apply_updates(params, updates), opt_state, optax.tree.norm(grads)
+
+
+@functools.lru_cache(maxsize=16)
+def make_optimizer(learning_rate: float, schedule: str, warmup: int, iterations: int, clip_norm: float):
+    """clip_by_global_norm then Adam on a (warmup +) constant or cosine schedule; an
+    update whose gradient is not finite is skipped. Cached, so that equal settings
+    give the same object (and the jitted update is not compiled again)."""
+    if schedule == "cosine":
+        lr = optax.warmup_cosine_decay_schedule(
+            0.0 if warmup else learning_rate, learning_rate, max(warmup, 1) if warmup else 1,
+            max(iterations, warmup + 1), end_value=0.05 * learning_rate,
+        )
+    else:
+        lr = optax.linear_schedule(0.0, learning_rate, warmup) if warmup else learning_rate
+    return optax.apply_if_finite(optax.chain(optax.clip_by_global_norm(clip_norm), optax.adam(lr)), 10), lr
+
+
+def optimizer_for(problem: Problem):
+    c = problem.config["optimizer"]
+    return make_optimizer(c["learning_rate"], c["schedule"], c["warmup"], c["iterations"], c["clip_norm"])
+
+
+def constants(tunable: Tunable) -> dict:
+    """The valid constants of a tunable (host floats), for logs and reports."""
+    d = tunable.design()
+    out = {f"observer_pole_{i + 1}": float(p) for i, p in enumerate(tunable.observer_pole_values())}
+    out.update({f"reference_pole_{i + 1}": float(p) for i, p in enumerate(tunable.reference_pole_values())})
+    out.update({k: float(v) for k, v in tunable.scalars().items()})
+    out["mu"] = float(d.mu)
+    out["K_init_norm"] = float(jnp.linalg.norm(tunable.initial_gain()))
+    return out
+
+
+def _save_checkpoint(out: Path, problem: Problem, iteration: int, params, opt_state, history: list[dict]):
+    leaves = jax.tree_util.tree_leaves((params, opt_state))
+    data = {f"leaf_{i}": np.asarray(x) for i, x in enumerate(leaves)}
+    data["iteration"] = np.array(iteration)
+    data["fingerprint"] = np.array(problem.fingerprint)
+    data["history"] = np.array(_csv_text(history))
+    atomic_write(out / CHECKPOINT, lambda tmp: np.savez(tmp, **data))
+
+
+def _load_checkpoint(path: Path, problem: Problem, params, opt_state):
+    with np.load(path) as z:
+        if str(z["fingerprint"]) != problem.fingerprint:
+            from ..scenario import ScenarioError
+
+            raise ScenarioError(f"{path}: checkpoint of a different tune problem (remove it or use another --out)")
+        treedef = jax.tree_util.tree_structure((params, opt_state))
+        old = jax.tree_util.tree_leaves((params, opt_state))
+        leaves = [jnp.asarray(z[f"leaf_{i}"], dtype=jnp.result_type(x)) for i, x in enumerate(old)]
+        history = list(csv.DictReader(io.StringIO(str(z["history"]))))
+        iteration = int(z["iteration"])
+    params, opt_state = jax.tree_util.tree_unflatten(treedef, leaves)
+    history = [{k: _parse(v) for k, v in row.items()} for row in history]
+    return iteration, params, opt_state, history
+
+
+def _parse(v):
+    try:
+        return int(v)
+    except ValueError:
+        return float(v)
+
+
+def _csv_text(history: list[dict]) -> str:
+    if not history:
+        return ""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(history[0]), lineterminator="\n")
+    w.writeheader()
+    w.writerows(history)
+    return buf.getvalue()
+
+
+class TrainResult(eqx.Module):
+    tunable: Tunable
+    history: list
+    resumed_from: int
+
+
+def train(problem: Problem, out, *, resume: bool = False, progress: bool = True, callback=None) -> TrainResult:
+    """Run the optax loop of `problem`, writing `out/checkpoint.npz` after every
+    iteration and `out/history.csv`. With `resume`, continue from the checkpoint.
+    `callback(iteration, row)` runs after each checkpoint (tests use it to stop)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    params, static = eqx.partition(problem.tunable, problem.spec)
+    optimizer, lr = optimizer_for(problem)
+    opt_state = optimizer.init(params)
+    start, history = 0, []
+    if resume and (out / CHECKPOINT).exists():
+        start, params, opt_state, history = _load_checkpoint(out / CHECKPOINT, problem, params, opt_state)
+    n_iter = problem.config["optimizer"]["iterations"]
+    ts = jnp.asarray(problem.ts)
+    seed = problem.config["batch"]["seed"]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_iter, initial=start, desc="tune", unit="it", dynamic_ncols=True)
+    try:
+        for it in range(start, n_iter):
+            t0 = time.perf_counter()
+            # drawn eagerly: TwoLinkArm's value check cannot run under jit
+            batch = make_batch(problem.sampler, problem.base, seed, jnp.asarray(problem.batch_indices(it)))
+            loss, parts, grads = loss_and_grad(params, static, batch, ts, problem.integrator, problem.objective)
+            new_params, opt_state, gnorm = apply_update(params, grads, opt_state, optimizer)
+            loss = float(loss)
+            parts = jax.device_get(parts)
+            row = {
+                "iteration": it,
+                "loss": loss,
+                "mean_cost": float(np.mean(parts["cost"])),
+                "fallen": float(np.mean(parts["status"] != 0)),
+                "near_zero": float(np.mean((parts["status"] == 0) & (parts["final_max_abs_y"] < 0.01))),
+                "certificate": float(np.mean(parts["certificate"])),
+                "grad_norm": float(gnorm),
+                "finite": int(np.isfinite(float(gnorm))),
+                "learning_rate": float(lr(it) if callable(lr) else lr),
+                "seconds": 0.0,
+                **constants(eqx.combine(params, static)),
+            }
+            params = new_params
+            row["seconds"] = time.perf_counter() - t0
+            history.append(row)
+            _save_checkpoint(out, problem, it + 1, params, opt_state, history)
+            atomic_write(out / HISTORY, lambda tmp: Path(tmp).write_text(_csv_text(history)))
+            if bar is not None:
+                bar.set_postfix(loss=f"{loss:.4g}", fallen=f"{row['fallen']:.2f}")
+                bar.update(1)
+            if callback is not None:
+                callback(it, row)
+    finally:
+        if bar is not None:
+            bar.close()
+    return TrainResult(eqx.combine(params, static), history, start)
+
+
+def plot_history(history: list[dict], path, title="tuning") -> None:
+    """Loss and fraction of fallen training rollouts per iteration (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    it = [r["iteration"] for r in history]
+    fig, ax = plt.subplots(2, 1, figsize=(6, 5), sharex=True)
+    ax[0].plot(it, [r["loss"] for r in history], label="loss (training batch)")
+    ax[0].set_ylabel("loss")
+    ax[0].legend()
+    ax[1].plot(it, [r["fallen"] for r in history], label="fallen", color="C3")
+    ax[1].plot(it, [r["near_zero"] for r in history], label="|y(T)| < 0.01", color="C2")
+    ax[1].set_ylabel("fraction of batch")
+    ax[1].set_xlabel("iteration")
+    ax[1].legend()
+    ax[0].set_title(title)
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)

@@ -1,0 +1,148 @@
+"""Held-out validation: default against tuned constants on a fresh Monte-Carlo batch.
+
+Both designs are read from scenario files (the base and `tuned.toml`) and sampled
+with the same seed, so rollout i of the two sides shares q(0), the arm and the
+relative perturbation of the initial estimates (a paired comparison). Each side
+runs under every switch of `[validate] switches` with the accurate adaptive
+solver; the rows report the success rate (settled: |y| < 0.01 rad from some
+saved time to the end, without a fall) with a 95 % Wilson interval, mean and
+CVaR of the objective's J, settling-time quantiles and peak torque.
+"""
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..metrics import summarise_trace, trace_fn
+from ..run import atomic_write
+from ..scenario import Scenario
+from ..setup import initial_state, make_loop
+from ..simulate import Integrator, save_times, simulate
+from ..sweep.samplers import draw_batch
+from .objective import Objective, aggregate, cost_from_trace
+
+
+def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95 % by default)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+@eqx.filter_jit
+def _rollouts(design, plants, initials, ts, integrator, objective):
+    def one(plant, init):
+        loop = make_loop(plant, design)
+        r = simulate(loop, initial_state(loop, init), ts, integrator, saveat_fn=trace_fn(loop, design))
+        s = summarise_trace(r.ts, r.states, r.valid, r.final, r.status, r.t_final, r.num_steps)
+        c = cost_from_trace(ts, r.states, r.valid, r.status, r.t_final, objective)
+        return {**{k: s[k] for k in ("status", "settled", "settling_time", "peak_abs_u", "num_steps")}, "J": c["cost"]}
+
+    return jax.vmap(one)(plants, initials)
+
+
+def rollouts(scenario: Scenario, switch: str, realisation: str, sampler, seed: int, size: int, t1: float,
+             save_dt: float, integrator: Integrator, objective: Objective, chunk: int = 128) -> dict:
+    """Per-rollout numbers of `size` held-out rollouts of `scenario` (numpy)."""
+    design = dataclasses.replace(scenario.design, switch=switch, realisation=realisation)
+    ts = jnp.asarray(save_times(t1, save_dt))
+    parts = []
+    for start in range(0, size, chunk):
+        idx = jnp.arange(start, start + chunk)  # a full chunk always (one compile); cut below
+        sample = draw_batch(sampler, scenario, seed, idx)
+        parts.append(jax.device_get(_rollouts(design, sample.plant, sample.initial, ts, integrator, objective)))
+    return {k: np.concatenate([p[k] for p in parts])[:size] for k in parts[0]}
+
+
+def summarise(r: dict, alpha: float) -> dict:
+    n = len(r["J"])
+    k = int(np.sum(r["settled"]))
+    lo, hi = wilson(k, n)
+    ts = np.sort(r["settling_time"])
+    settled_ts = r["settling_time"][r["settled"]]
+    # "inverted_cdf": an order statistic, so unsettled rollouts (inf) give inf, not nan
+    q = lambda a, p: float(np.quantile(a, p, method="inverted_cdf")) if len(a) else math.inf  # noqa: E731
+    return {
+        "n": n,
+        "settled": k,
+        "success_rate": k / n,
+        "success_95": [lo, hi],
+        "fallen_rate": float(np.mean(r["status"] != 0)),
+        "J_mean": float(np.mean(r["J"])),
+        f"J_cvar_{alpha:g}": float(aggregate(jnp.asarray(r["J"]), alpha)),
+        "settling_time_p50": q(ts, 0.5),
+        "settling_time_p90": q(ts, 0.9),
+        "settling_time_p50_of_settled": q(settled_ts, 0.5),
+        "settling_time_p90_of_settled": q(settled_ts, 0.9),
+        "peak_abs_u_p50": float(np.median(r["peak_abs_u"])),
+        "peak_abs_u_p95": q(r["peak_abs_u"], 0.95),
+        "peak_abs_u_p50_of_settled": q(r["peak_abs_u"][r["settled"]], 0.5),
+        "num_steps_max": int(np.max(r["num_steps"])),
+    }
+
+
+def validate(problem, tuned: Scenario, progress=print) -> dict:
+    """Default (the base scenario) against `tuned` on the held-out batch."""
+    vc, oc = problem.config["validate"], problem.config["objective"]
+    alpha = vc["cvar_alpha"]
+    report = {"held_out": {k: vc[k] for k in ("size", "seed", "t1", "switches", "rtol", "atol")},
+              "batch": problem.config["batch"], "cvar_alpha": alpha, "rows": {}, "paired": {}}
+    for switch in vc["switches"]:
+        raw = {}
+        for name, sc in (("default", problem.base), ("tuned", tuned)):
+            integ = Integrator(solver="tsit5", rtol=vc["rtol"], atol=vc["atol"], max_steps=vc["max_steps"],
+                               y_max=sc.integrator.y_max, state_max=sc.integrator.state_max)
+            progress(f"validate: {name} constants, {switch} switch, {vc['size']} held-out rollouts ...")
+            raw[name] = rollouts(sc, switch, problem.config["integrator"]["realisation"], problem.sampler,
+                                 vc["seed"], vc["size"], vc["t1"], oc["save_dt"], integ, problem.objective, vc["chunk"])
+            report["rows"][f"{name}/{switch}"] = summarise(raw[name], alpha)
+        d, t = raw["default"]["settled"], raw["tuned"]["settled"]
+        report["paired"][switch] = {"only_tuned_settles": int(np.sum(t & ~d)), "only_default_settles": int(np.sum(d & ~t)),
+                                    "both": int(np.sum(t & d)), "neither": int(np.sum(~t & ~d))}
+    return report
+
+
+def _fmt(x, digits=3):
+    if isinstance(x, float) and math.isinf(x):
+        return "inf"
+    return f"{x:.{digits}g}"
+
+
+def markdown(report: dict) -> str:
+    a = report["cvar_alpha"]
+    h = report["held_out"]
+    lines = [
+        f"Held-out batch: {h['size']} rollouts, seed {h['seed']}, horizon {h['t1']:g} s, tsit5 rtol {h['rtol']:g}.",
+        "",
+        f"| constants / switch | settled | 95 % interval | fallen | mean J | CVaR{a:g} J | t_s p50 | t_s p90 "
+        "| t_s p50 (settled) | peak abs u p50 | peak abs u p95 |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in report["rows"].items():
+        lo, hi = r["success_95"]
+        lines.append(
+            f"| {name} | {r['settled']}/{r['n']} ({100 * r['success_rate']:.1f} %) | [{100 * lo:.1f}, {100 * hi:.1f}] % "
+            f"| {100 * r['fallen_rate']:.1f} % | {_fmt(r['J_mean'])} | {_fmt(r[f'J_cvar_{a:g}'])} "
+            f"| {_fmt(r['settling_time_p50'])} | {_fmt(r['settling_time_p90'])} | {_fmt(r['settling_time_p50_of_settled'])} "
+            f"| {_fmt(r['peak_abs_u_p50'])} | {_fmt(r['peak_abs_u_p95'])} |"
+        )
+    lines += ["", "Paired (same rollout index, same draw):", ""]
+    for switch, p in report["paired"].items():
+        lines.append(f"- {switch}: only tuned settles {p['only_tuned_settles']}, only default settles "
+                     f"{p['only_default_settles']}, both {p['both']}, neither {p['neither']}")
+    return "\n".join(lines) + "\n"
+
+
+def write(report: dict, out) -> None:
+    out = Path(out)
+    atomic_write(out / "validation.json", lambda tmp: Path(tmp).write_text(json.dumps(report, indent=2, default=float)))
+    atomic_write(out / "validation.md", lambda tmp: Path(tmp).write_text(markdown(report)))

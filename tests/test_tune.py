@@ -1,0 +1,296 @@
+"""Tuning (issue 4): parametrisations, gradient against finite differences, the
+certificate channel, optimiser steps, no recompilation, resume, the CLI.
+
+Every gradient test shares one compiled `loss_and_grad` (same problem statics)."""
+
+import argparse
+import csv
+import io
+import json
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxadapt.design import certificate_margin, place_observer_poles, spr_pair
+from jaxadapt.scenario import ScenarioError, load
+from jaxadapt.tune import cli
+from jaxadapt.tune.config import from_dict, load_problem
+from jaxadapt.tune.objective import make_batch, margin_fn
+from jaxadapt.tune.params import LEAVES, inverse_positive, place_poles
+from jaxadapt.tune.train import apply_update, loss_and_grad, train
+
+ROOT = Path(__file__).resolve().parents[1]
+BASE = ROOT / "jaxadapt" / "scenarios" / "fig5.toml"
+
+SMALL = f"""
+[problem]
+base = "{BASE}"
+[tunable]
+train = {json.dumps(list(LEAVES))}
+[batch]
+size = 3
+seed = 5
+resample = false
+q0_low = [-0.4, -0.4]
+q0_high = [0.4, 0.4]
+perturb = 0.2
+spread_B_hat = 0.1
+spread_G_hat = 0.1
+spread_K = 0.03
+[objective]
+t1 = 1.5
+save_dt = 0.05
+certificate_weight = 0.01
+[integrator]
+rtol = 1e-10
+atol = 1e-12
+max_steps = 3000
+[optimizer]
+iterations = 3
+learning_rate = 0.01
+warmup = 0
+schedule = "constant"
+[validate]
+size = 4
+chunk = 4
+seed = 99
+t1 = 1.5
+switches = ["continuous"]
+rtol = 1e-6
+atol = 1e-8
+"""
+
+
+@pytest.fixture(scope="module")
+def tune_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("tune") / "small.toml"
+    path.write_text(SMALL)
+    return path
+
+
+@pytest.fixture(scope="module")
+def problem(tune_file):
+    return load_problem(tune_file)
+
+
+def _evaluate(problem, tunable, batch, objective=None):
+    params, static = eqx.partition(tunable, problem.spec)
+    loss, parts, grads = loss_and_grad(params, static, batch, jnp.asarray(problem.ts), problem.integrator,
+                                       objective or problem.objective)
+    return float(loss), jax.device_get(parts), grads
+
+
+def _off_default(problem):
+    """Asymmetric constants (so that no eigenvalue of P is repeated) with the sigma
+    term active: K0 = 150 < ||k(0)|| ~ 229 < 2 K0."""
+    t = problem.tunable
+    k = jax.random.split(jax.random.PRNGKey(3), 4)
+    return eqx.tree_at(
+        lambda t: (t.observer_poles, t.reference_poles, t.Q, t.K0, t.K_offset, t.mu),
+        t,
+        (t.observer_poles + 0.2 * jax.random.normal(k[0], (4,)), t.reference_poles + 0.3 * jax.random.normal(k[1], (4,)),
+         t.Q + 0.3 * jnp.tril(jax.random.normal(k[2], (4, 4))), jnp.asarray(inverse_positive(150.0, 300.0)),
+         0.02 * jax.random.normal(k[3], (2, 4)), jnp.asarray(0.3)),
+    )
+
+
+# ---------------------------------------------------------------- parametrisations
+
+
+def test_defaults_reproduce_the_base_design(problem):
+    d, base = problem.tunable.design(), problem.base.design
+    for name in ("G0", "A_m", "Q", "gamma_theta", "gamma_k", "sigma0", "K0", "mu"):
+        np.testing.assert_allclose(getattr(d, name), getattr(base, name), rtol=1e-9, atol=1e-9, err_msg=name)
+    np.testing.assert_allclose(problem.tunable.initial_gain(), problem.base.initial.K, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("scale", [1.0, 10.0, 40.0])
+def test_every_real_input_gives_valid_constants(problem, scale):
+    leaves, treedef = jax.tree_util.tree_flatten(eqx.filter(problem.tunable, problem.spec))
+    keys = jax.random.split(jax.random.PRNGKey(int(scale)), len(leaves))
+    for trial in range(3):
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, trial))(keys)
+        raw = [scale * jax.random.normal(k, jnp.shape(x)) for k, x in zip(keys, leaves)]
+        t = eqx.combine(jax.tree_util.tree_unflatten(treedef, raw), problem.tunable)
+        d = t.design()
+        assert np.max(np.linalg.eigvals(np.asarray(d.A + d.G0 @ d.C)).real) < 0, "A0 not Hurwitz"
+        assert np.max(np.linalg.eigvals(np.asarray(d.A_m)).real) < 0, "A_m not Hurwitz"
+        Q = np.asarray(d.Q)
+        np.testing.assert_allclose(Q, Q.T, atol=1e-12)
+        assert np.min(np.linalg.eigvalsh(Q)) > 0
+        for name in ("gamma_theta", "gamma_k", "sigma0", "K0"):
+            assert float(getattr(d, name)) > 0 and np.isfinite(float(getattr(d, name))), name
+        mu_sup = float(spr_pair(d.A_m, d.C, d.Q)[2])
+        if np.isfinite(mu_sup) and mu_sup > 0:  # P's Cholesky can fail for extreme A_m; mu is then undefined anyway
+            assert 0 < float(d.mu) < mu_sup
+        assert np.all(np.isfinite(np.asarray(t.initial_gain())))
+
+
+def test_pole_placement_matches_the_core(problem):
+    poles = np.array([-1.5, -2.5, -7.0, -7.0])
+    np.testing.assert_allclose(place_poles(problem.tunable.frame.A, problem.tunable.frame.C, poles),
+                               place_observer_poles(problem.tunable.frame.A, problem.tunable.frame.C, poles),
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_margin_matches_the_core_certificate(problem):
+    t = _off_default(problem)
+    d = t.design()
+    from jaxadapt.setup import make_loop
+
+    loop = make_loop(problem.base.plant, d)
+    filters = loop.regulator.filters
+    k = jax.random.split(jax.random.PRNGKey(0), 3)
+    state = loop.init(jnp.zeros(4), jnp.zeros(4), problem.base.initial.B_hat, problem.base.initial.G_hat,
+                      problem.base.initial.K)
+    state = state._replace(Y=jax.random.normal(k[0], state.Y.shape),
+                           B_hat=state.B_hat * (1 + 0.1 * jax.random.normal(k[1], state.B_hat.shape)))
+    P = spr_pair(d.A_m, d.C, d.Q)[0]
+    expected = certificate_margin(P, d.mu, d.C, d.sigma0, filters.matrices(state.Y), state.B_hat, state.K)
+    np.testing.assert_allclose(margin_fn(d, filters)(state), expected, rtol=1e-10)
+
+
+# ---------------------------------------------------------------- gradients
+
+
+@pytest.fixture(scope="module")
+def batch(problem):
+    return make_batch(problem.sampler, problem.base, 5, jnp.arange(3))
+
+
+def test_gradient_matches_central_differences(problem, batch):
+    """Every trained leaf, along a random direction, to 1e-4 relative (float64)."""
+    tunable = _off_default(problem)
+    loss, parts, grads = _evaluate(problem, tunable, batch)
+    assert np.all(parts["status"] == 0)
+    assert np.isfinite(loss)
+    h = 1e-5
+    keys = jax.random.split(jax.random.PRNGKey(11), len(LEAVES))
+    for key, name in zip(keys, LEAVES):
+        leaf = getattr(tunable, name)
+        v = jax.random.normal(key, jnp.shape(leaf))
+        if name == "Q":
+            v = jnp.tril(v)  # only the lower triangle is a parameter
+        shifted = lambda s: eqx.tree_at(lambda t: getattr(t, name), tunable, leaf + s * v)  # noqa: E731
+        fd = (_evaluate(problem, shifted(h), batch)[0] - _evaluate(problem, shifted(-h), batch)[0]) / (2 * h)
+        ad = float(jnp.sum(getattr(grads, name) * v))
+        assert abs(ad) > 1e-8, f"{name}: gradient vanishes here"
+        assert abs(ad - fd) <= 1e-4 * abs(fd), f"{name}: AD {ad:.10g} vs FD {fd:.10g}"
+
+
+def test_certificate_is_the_only_channel_of_Q_and_mu(problem, batch):
+    tunable = _off_default(problem)
+    obj = problem.objective
+    _, parts, on = _evaluate(problem, tunable, batch)
+    assert np.all(parts["certificate"] > 0)  # the margin is violated along these rollouts
+    _, _, off = _evaluate(problem, tunable, batch, eqx.tree_at(lambda o: o.certificate_weight, obj, jnp.asarray(0.0)))
+    for name in ("Q", "mu"):
+        assert float(jnp.max(jnp.abs(getattr(on, name)))) > 0, name
+        assert float(jnp.max(jnp.abs(getattr(off, name)))) == 0.0, name
+    assert float(jnp.max(jnp.abs(off.gamma_k))) > 0  # the loop's constants still have a gradient
+    # near the upright (both violating terms scale with the state) the certificate holds everywhere:
+    # active weight, no violation, no gradient
+    tiny = batch._replace(initial=batch.initial._replace(plant=1e-9 * batch.initial.plant, x_hat=1e-9 * batch.initial.x_hat))
+    _, parts, held = _evaluate(problem, tunable, tiny)
+    assert np.all(parts["certificate"] == 0)
+    for name in ("Q", "mu"):
+        assert float(jnp.max(jnp.abs(getattr(held, name)))) == 0.0, name
+
+
+# ---------------------------------------------------------------- training
+
+
+@pytest.fixture(scope="module")
+def trained(problem, tmp_path_factory):
+    sizes = []
+    out = tmp_path_factory.mktemp("run")
+    result = train(problem, out, progress=False,
+                   callback=lambda it, row: sizes.append((loss_and_grad._cached._cache_size(),
+                                                          apply_update._cached._cache_size())))
+    return result, sizes, out
+
+
+def test_optimiser_steps_decrease_the_training_loss(problem, batch, trained):
+    result, _, out = trained
+    first = result.history[0]["loss"]
+    last, _, _ = _evaluate(problem, result.tunable, batch)
+    assert last < first
+    rows = list(csv.DictReader(io.StringIO((out / "history.csv").read_text())))
+    assert len(rows) == 3 and float(rows[0]["loss"]) == pytest.approx(first)
+
+
+def test_second_step_does_not_recompile(trained):
+    _, sizes, _ = trained
+    assert len(sizes) == 3
+    assert sizes[1] == sizes[0] and sizes[2] == sizes[0]
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_resume_continues_from_the_last_checkpoint(problem, trained, tmp_path):
+    result, _, _ = trained
+
+    def kill(it, row):
+        if it == 1:
+            raise _Killed
+
+    with pytest.raises(_Killed):
+        train(problem, tmp_path, progress=False, callback=kill)
+    seen = []
+    resumed = train(problem, tmp_path, resume=True, progress=False, callback=lambda it, row: seen.append(it))
+    assert resumed.resumed_from == 2 and seen == [2]
+    a = jax.tree_util.tree_leaves(eqx.filter(resumed.tunable, problem.spec))
+    b = jax.tree_util.tree_leaves(eqx.filter(result.tunable, problem.spec))
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-14)
+    assert [r["loss"] for r in resumed.history] == pytest.approx([r["loss"] for r in result.history], rel=1e-12)
+
+
+def test_cli_writes_a_loadable_tuned_scenario(tune_file, problem, tmp_path):
+    code = cli.main(argparse.Namespace(file=str(tune_file), out=str(tmp_path), resume=False))
+    assert code == 0
+    for name in ("tuned.toml", "history.csv", "loss.png", "validation.json", "validation.md", "checkpoint.npz"):
+        assert (tmp_path / name).exists(), name
+    tuned = load(tmp_path / "tuned.toml")
+    report = json.loads((tmp_path / "validation.json").read_text())
+    assert set(report["rows"]) == {"default/continuous", "tuned/continuous"}
+    assert report["rows"]["tuned/continuous"]["n"] == 4
+    # the scenario holds the tuned constants
+    assert report["tuned_constants"]["gamma_k"] == pytest.approx(float(tuned.design.gamma_k), rel=1e-12)
+    assert report["tuned_constants"]["K0"] == pytest.approx(float(tuned.design.K0), rel=1e-12)
+
+
+# ---------------------------------------------------------------- the tune file
+
+
+@pytest.mark.parametrize(
+    "patch, message",
+    [
+        ({"batch": {"sizes": 3}}, "[batch] sizes: unknown key"),
+        ({"optimiser": {}}, "unknown section [optimiser]"),
+        ({"batch": {"perturb": 1.5}}, "[batch] perturb"),
+        ({"tunable": {"train": ["poles"]}}, "[tunable] train: unknown leaf 'poles'"),
+        ({"tunable": {"train": ["mu"]}, "objective": {"certificate_weight": 0.0}}, "certificate_weight"),
+        ({"validate": {"seed": 5}}, "[validate] seed"),
+        ({"tunable": {"reference_poles": [-1.0, -2.0, -3.0, 1.0]}}, "[tunable] reference_poles"),
+    ],
+)
+def test_tune_file_errors_name_the_field(patch, message):
+    raw = {"problem": {"base": str(BASE)}, "batch": {"seed": 5}}
+    for section, values in patch.items():
+        raw.setdefault(section, {}).update(values)
+    with pytest.raises(ScenarioError) as e:
+        from_dict(raw)
+    assert message in str(e.value)
+
+
+def test_shipped_tune_file_loads():
+    p = load_problem(ROOT / "sweeps" / "tune.toml")
+    assert p.config["validate"]["size"] > p.config["batch"]["size"]
+    assert p.config["validate"]["seed"] != p.config["batch"]["seed"]
