@@ -1,5 +1,6 @@
 """Design helpers: observer gain, observer-form truth, matching gain, SPR pair, certificate."""
 
+import jax
 import jax.numpy as jnp
 
 from ._types import Array, Float, Scalar
@@ -11,6 +12,8 @@ def _blocks(C: Float[Array, "m n"]) -> list[int]:
     b_1 = 0 < b_2 < ... (block observable form); raise otherwise."""
     import numpy as np
 
+    if isinstance(C, jax.core.Tracer):
+        raise ValueError("poles: C must be concrete (not traced) to place poles; pass it as a numpy array")
     C = np.asarray(C)
     m, n = C.shape
     starts = []
@@ -33,11 +36,12 @@ def place_observer_poles(A: Float[Array, "n n"], C: Float[Array, "m n"], poles) 
     joint's observer error evolves on its own: one documented choice among the
     many G0 that give the same spectrum when m > 1. Differentiable in `poles`.
     """
+    starts = _blocks(C)  # C's structure must be concrete (it is the designer's choice), A and poles may be traced
     A, C, poles = jnp.asarray(A), jnp.asarray(C), jnp.asarray(poles)
     n, m = A.shape[0], C.shape[0]
     if poles.shape != (n,):
         raise ValueError(f"poles must have {n} entries, got shape {poles.shape}")
-    starts = _blocks(C) + [n]
+    starts = starts + [n]
     G0 = jnp.zeros((n, m), A.dtype)
     for i in range(m):
         a, b = starts[i], starts[i + 1]

@@ -107,6 +107,12 @@ def simulate(
     raises on a bad rollout: it is reported in `status` (0 ok, 1 diverged,
     2 max_steps). `saveat_fn(t, state, args)` saves a reduction instead of the
     whole state (sweeps use it to keep memory small).
+
+    Gradients: under `jit`, reverse mode with the default
+    `RecursiveCheckpointAdjoint()` was measured to return wrong gradients for
+    rollouts that the terminating event stops early. To differentiate such
+    rollouts pass `adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=integrator.max_steps)`,
+    as `jaxadapt.tune` does (docs/tuning.md); rollouts that run to ts[-1] are fine.
     """
     ts = jnp.asarray(ts)
     fixed = integrator.dt is not None

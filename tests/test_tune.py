@@ -20,7 +20,7 @@ from jaxadapt.scenario import ScenarioError, load
 from jaxadapt.tune import cli
 from jaxadapt.tune.config import from_dict, load_problem
 from jaxadapt.tune.objective import make_batch, margin_fn
-from jaxadapt.tune.params import LEAVES, inverse_positive, place_poles
+from jaxadapt.tune.params import LEAVES, inverse_positive
 from jaxadapt.tune.train import apply_update, loss_and_grad, train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,11 +130,12 @@ def test_every_real_input_gives_valid_constants(problem, scale):
         assert np.all(np.isfinite(np.asarray(t.initial_gain())))
 
 
-def test_pole_placement_matches_the_core(problem):
-    poles = np.array([-1.5, -2.5, -7.0, -7.0])
-    np.testing.assert_allclose(place_poles(problem.tunable.frame.A, problem.tunable.frame.C, poles),
-                               place_observer_poles(problem.tunable.frame.A, problem.tunable.frame.C, poles),
-                               rtol=1e-12, atol=1e-12)
+def test_pole_placement_is_traceable(problem):
+    """The core's placement runs under jit with traced poles (tuning needs it)."""
+    A, C = problem.tunable.frame.A, problem.tunable.frame.C
+    poles = jnp.array([-1.5, -2.5, -7.0, -7.0])
+    G0 = jax.jit(lambda p: place_observer_poles(A, C, p))(poles)
+    np.testing.assert_allclose(np.sort(np.linalg.eigvals(A + G0 @ C).real), np.sort(poles), atol=1e-5)
 
 
 def test_margin_matches_the_core_certificate(problem):
@@ -187,7 +188,7 @@ def test_certificate_is_the_only_channel_of_Q_and_mu(problem, batch):
     obj = problem.objective
     _, parts, on = _evaluate(problem, tunable, batch)
     assert np.all(parts["certificate"] > 0)  # the margin is violated along these rollouts
-    _, _, off = _evaluate(problem, tunable, batch, eqx.tree_at(lambda o: o.certificate_weight, obj, jnp.asarray(0.0)))
+    _, _, off = _evaluate(problem, tunable, batch, eqx.tree_at(lambda o: o.certificate_weight, obj, jnp.zeros((), float)))
     for name in ("Q", "mu"):
         assert float(jnp.max(jnp.abs(getattr(on, name)))) > 0, name
         assert float(jnp.max(jnp.abs(getattr(off, name)))) == 0.0, name
@@ -279,6 +280,7 @@ def test_cli_writes_a_loadable_tuned_scenario(tune_file, problem, tmp_path):
         ({"tunable": {"train": ["mu"]}, "objective": {"certificate_weight": 0.0}}, "certificate_weight"),
         ({"validate": {"seed": 5}}, "[validate] seed"),
         ({"tunable": {"reference_poles": [-1.0, -2.0, -3.0, 1.0]}}, "[tunable] reference_poles"),
+        ({"tunable": {"observer_poles": [-2.0, -3.0, -3.0, -3.0]}}, "[tunable] observer_poles: [-2.0, -3.0, -3.0, -3.0] do not"),
     ],
 )
 def test_tune_file_errors_name_the_field(patch, message):

@@ -77,25 +77,6 @@ def inverse_spd_normalised(Q) -> np.ndarray:
     return np.linalg.cholesky(S - EPS * np.eye(n))
 
 
-def place_poles(A: np.ndarray, C: np.ndarray, poles) -> Float[Array, "n m"]:
-    """`jaxadapt.design.place_observer_poles` for a concrete (A, C) and traced poles
-    (the core's version reads C's structure from an array, which `jit` traces):
-    Ackermann's formula per output block, the same G0."""
-    A, C = np.asarray(A, dtype=float), np.asarray(C, dtype=float)
-    n, m = A.shape[0], C.shape[0]
-    starts = [int(np.flatnonzero(C[i])[0]) for i in range(m)] + [n]  # C checked by tunable_from_scenario
-    poles = jnp.asarray(poles)
-    G0 = jnp.zeros((n, m), poles.dtype)
-    for i in range(m):
-        a, b = starts[i], starts[i + 1]
-        Ab, k = A[a:b, a:b], b - a
-        Ob = np.stack([np.linalg.matrix_power(Ab, j)[0] for j in range(k)])  # observability matrix
-        coeffs = jnp.poly(poles[a:b]).real
-        phi = sum(c * np.linalg.matrix_power(Ab, k - j) for j, c in enumerate(coeffs))
-        G0 = G0.at[a:b, i].set(-phi @ np.linalg.solve(Ob, np.eye(k)[:, -1]))
-    return G0
-
-
 def _freeze(x) -> tuple:
     return tuple(map(tuple, np.asarray(x, dtype=float).tolist()))
 
@@ -162,7 +143,7 @@ class Tunable(eqx.Module):
         }
 
     def G0(self) -> Float[Array, "n m"]:
-        return place_poles(self.frame.A, self.frame.C, self.observer_pole_values())
+        return place_observer_poles(self.frame.A, self.frame.C, self.observer_pole_values())
 
     def A_m(self) -> Float[Array, "n n"]:
         return arm_reference_model(self.frame.T, self.reference_pole_values())
@@ -212,11 +193,15 @@ def tunable_from_scenario(scenario, observer_poles, reference_poles, switch="con
     if np.any(obs >= 0) or np.any(ref >= 0):
         raise ValueError("observer and reference poles must be negative")
     place_observer_poles(d.A, d.C, obs)  # raises unless C has the block structure pole placement needs
+    scalars = {name: float(getattr(d, name)) for name in ("gamma_theta", "gamma_k", "sigma0", "K0")}
+    for name, value in scalars.items():
+        if not value > 0:
+            raise ValueError(f"{name}: the base scenario's value {value} is not positive (the tuned map is positive)")
     cfg_K = np.asarray(scenario.initial.K)
     frame = Frame(
         A_=d.A, C_=d.C, G_nominal=jnp.asarray(G_nom), B_nominal=jnp.asarray(B_nom), T=jnp.asarray(T),
         observer_scale=jnp.asarray(np.abs(obs)), reference_scale=jnp.asarray(np.abs(ref)),
-        scalar_scale=jnp.asarray([float(d.gamma_theta), float(d.gamma_k), float(d.sigma0), float(d.K0)]),
+        scalar_scale=jnp.asarray(list(scalars.values())),
         K_scale=jnp.asarray(0.1 * float(np.mean(np.abs(cfg_K))) if np.any(cfg_K) else 1.0),
         switch=switch, realisation=realisation,
     )
@@ -227,17 +212,15 @@ def tunable_from_scenario(scenario, observer_poles, reference_poles, switch="con
         reference_poles=jnp.asarray(inverse_positive(-ref, np.abs(ref))),
         Q=jnp.asarray(inverse_spd_normalised(d.Q)),
         mu=jnp.asarray(inverse_unit_interval(float(d.mu) / float(P_sup))),
-        gamma_theta=jnp.asarray(inverse_positive(float(d.gamma_theta), float(d.gamma_theta))),
-        gamma_k=jnp.asarray(inverse_positive(float(d.gamma_k), float(d.gamma_k))),
-        sigma0=jnp.asarray(inverse_positive(float(d.sigma0), float(d.sigma0))),
-        K0=jnp.asarray(inverse_positive(float(d.K0), float(d.K0))),
+        **{name: jnp.asarray(inverse_positive(value, value)) for name, value in scalars.items()},
         K_offset=jnp.zeros((m, n)),
         frame=frame,
     )
     new = tunable.design()
-    for name, a, b in (("G0", new.G0, d.G0), ("A_m", new.A_m, d.A_m)):
+    checks = (("observer_poles", obs, "G0", new.G0, d.G0), ("reference_poles", ref, "A_m", new.A_m, d.A_m))
+    for key, poles, name, a, b in checks:
         if not np.allclose(np.asarray(a), np.asarray(b), rtol=1e-8, atol=1e-8 * (1 + np.max(np.abs(np.asarray(b))))):
-            raise ValueError(f"{name}: the given poles do not reproduce the scenario's {name}")
+            raise ValueError(f"{key}: {poles.tolist()} do not reproduce the base scenario's {name}")
     return tunable
 
 
