@@ -63,7 +63,8 @@ def _field(section, key):
     return f"[{section}] {key}"
 
 
-def _number(value, where, *, positive=False, nonnegative=False, integer=False):
+def number(value, where, *, positive=False, nonnegative=False, integer=False, below=None):
+    """A validated number from a config file (`where` names the field in errors)."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ScenarioError(f"{where}: expected a number, got {value!r}")
     if not math.isfinite(value):
@@ -74,6 +75,8 @@ def _number(value, where, *, positive=False, nonnegative=False, integer=False):
         raise ScenarioError(f"{where}: must be positive, got {value!r}")
     if nonnegative and value < 0:
         raise ScenarioError(f"{where}: must be non-negative, got {value!r}")
+    if below is not None and value >= below:
+        raise ScenarioError(f"{where}: must be below {below}, got {value!r}")
     return int(value) if integer else float(value)
 
 
@@ -174,7 +177,7 @@ def from_dict(raw: dict) -> Scenario:
     if kind == "two_link_arm":
         if (n, m) != (4, 2):
             raise ScenarioError(f"[observer] A, C: the two-link arm needs n = 4, m = 2, got n = {n}, m = {m}")
-        p = {k: _number(get("plant", k), _field("plant", k), positive=True) for k in ("L1", "L2", "M1", "M2", "g")}
+        p = {k: number(get("plant", k), _field("plant", k), positive=True) for k in ("L1", "L2", "M1", "M2", "g")}
         q0 = _array(get("plant", "q0"), _field("plant", "q0"), (2,))
         qdot0 = _array(get("plant", "qdot0"), _field("plant", "qdot0"), (2,))
         plant = TwoLinkArm(**p)
@@ -211,7 +214,7 @@ def from_dict(raw: dict) -> Scenario:
         where_G0 = _field("observer", "poles")
     _hurwitz(A + G0 @ C, f"{where_G0}: A0 = A + G0 C")
     cfg["observer"]["G0"] = G0
-    cfg["observer"]["gamma"] = _number(get("observer", "gamma"), _field("observer", "gamma"), nonnegative=True)
+    cfg["observer"]["gamma"] = number(get("observer", "gamma"), _field("observer", "gamma"), nonnegative=True)
     for key, default in (("B_hat_init", 1), ("G_hat_init", 0)):
         if given("observer", key):
             val = _array(get("observer", key), _field("observer", key), (n, m))
@@ -243,9 +246,9 @@ def from_dict(raw: dict) -> Scenario:
     _hurwitz(A_m, _field("controller", "A_m"))
     cc = cfg["controller"]
     cc["A_m"] = A_m
-    cc["gamma"] = _number(get("controller", "gamma"), _field("controller", "gamma"), nonnegative=True)
-    cc["sigma0"] = _number(get("controller", "sigma0"), _field("controller", "sigma0"), nonnegative=True)
-    cc["K0"] = _number(get("controller", "K0"), _field("controller", "K0"), positive=True)
+    cc["gamma"] = number(get("controller", "gamma"), _field("controller", "gamma"), nonnegative=True)
+    cc["sigma0"] = number(get("controller", "sigma0"), _field("controller", "sigma0"), nonnegative=True)
+    cc["K0"] = number(get("controller", "K0"), _field("controller", "K0"), positive=True)
     cc["switch"] = _choice(get("controller", "switch"), _field("controller", "switch"), SWITCHES)
     if given("controller", "K_init"):
         K = _array(get("controller", "K_init"), _field("controller", "K_init"), (m, n))
@@ -261,7 +264,7 @@ def from_dict(raw: dict) -> Scenario:
     _, _, mu_sup = spr_pair(A_m, C, Q)
     mu_sup = float(mu_sup)
     if given("controller", "mu"):
-        mu = _number(get("controller", "mu"), _field("controller", "mu"), positive=True)
+        mu = number(get("controller", "mu"), _field("controller", "mu"), positive=True)
         if mu >= mu_sup:
             raise ScenarioError(f"{_field('controller', 'mu')}: must be below lambda_min(P^-1/2 Q P^-1/2)/2 = {mu_sup:.6g}")
     else:
@@ -270,7 +273,7 @@ def from_dict(raw: dict) -> Scenario:
 
     # ---- simulation
     sc = cfg["simulation"]
-    sim = lambda k, **kw: _number(get("simulation", k), _field("simulation", k), **kw)  # noqa: E731
+    sim = lambda k, **kw: number(get("simulation", k), _field("simulation", k), **kw)  # noqa: E731
     sc["t1"] = sim("t1", positive=True)
     sc["save_dt"] = sim("save_dt", positive=True)
     if sc["save_dt"] > sc["t1"]:
@@ -287,9 +290,9 @@ def from_dict(raw: dict) -> Scenario:
 
     # ---- random initial estimates
     rc = cfg["random_init"]
-    rc["seed"] = _number(get("random_init", "seed"), _field("random_init", "seed"), nonnegative=True, integer=True)
+    rc["seed"] = number(get("random_init", "seed"), _field("random_init", "seed"), nonnegative=True, integer=True)
     for key in ("spread_B_hat", "spread_G_hat", "spread_K"):
-        rc[key] = _number(get("random_init", key), _field("random_init", key), nonnegative=True)
+        rc[key] = number(get("random_init", key), _field("random_init", key), nonnegative=True)
 
     design = Design(
         A=jnp.asarray(A), C=jnp.asarray(C), G0=jnp.asarray(G0), gamma_theta=jnp.asarray(cfg["observer"]["gamma"]),

@@ -43,6 +43,7 @@ import numpy as np
 
 from ..scenario import SCHEMA as SCENARIO_SCHEMA
 from ..scenario import Scenario, ScenarioError, from_dict, to_toml
+from ..scenario import number as _number
 from .samplers import ARM_PARAMETERS, Sampler
 
 #: "adaptive": the scenario as given; "frozen": gamma_theta = gamma_k = sigma0 = 0,
@@ -135,20 +136,6 @@ def load_spec(path) -> SweepSpec:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ScenarioError(f"{path}: not valid TOML ({e})") from None
     return from_spec_dict(raw, path.parent, name=path.stem, path=path)
-
-
-def _number(value, where, *, positive=False, nonnegative=False, integer=False):
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ScenarioError(f"{where}: expected a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ScenarioError(f"{where}: must be finite, got {value!r}")
-    if integer and int(value) != value:
-        raise ScenarioError(f"{where}: expected an integer, got {value!r}")
-    if positive and value <= 0:
-        raise ScenarioError(f"{where}: must be positive, got {value!r}")
-    if nonnegative and value < 0:
-        raise ScenarioError(f"{where}: must be non-negative, got {value!r}")
-    return int(value) if integer else float(value)
 
 
 def angle(value, where) -> float:

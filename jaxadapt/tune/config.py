@@ -17,6 +17,7 @@ import numpy as np
 from ..filters import REALISATIONS
 from ..regulator import SWITCHES
 from ..scenario import Scenario, ScenarioError, load
+from ..scenario import number as _number
 from ..simulate import SOLVERS, Integrator, save_times
 from ..sweep.samplers import Sampler
 from .objective import Objective, check_output_matrix
@@ -76,22 +77,6 @@ class Problem:
 
 def _where(section, key):
     return f"[{section}] {key}"
-
-
-def _number(v, where, *, positive=False, nonnegative=False, integer=False, below=None):
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise ScenarioError(f"{where}: expected a number, got {v!r}")
-    if not math.isfinite(v):
-        raise ScenarioError(f"{where}: must be finite, got {v!r}")
-    if integer and int(v) != v:
-        raise ScenarioError(f"{where}: expected an integer, got {v!r}")
-    if positive and v <= 0:
-        raise ScenarioError(f"{where}: must be positive, got {v!r}")
-    if nonnegative and v < 0:
-        raise ScenarioError(f"{where}: must be non-negative, got {v!r}")
-    if below is not None and v >= below:
-        raise ScenarioError(f"{where}: must be below {below}, got {v!r}")
-    return int(v) if integer else float(v)
 
 
 def _vector(v, where, n):
