@@ -18,27 +18,24 @@ def _save(fig, path):
     plt.close(fig)
 
 
-def angles(result, scenario, title, path):
+def _signals(result, key, label, unit, what, title, path):
     t, keep = _valid(result)
-    y = result.signals["y"][keep]
+    x = result.signals[key][keep]
     fig, ax = plt.subplots(figsize=(7, 3.6))
-    for i in range(y.shape[1]):
-        ax.plot(t, y[:, i], label=f"$q_{i + 1}$")
+    for i in range(x.shape[1]):
+        ax.plot(t, x[:, i], label=f"${label}_{i + 1}$")
     ax.axhline(0, color="k", lw=0.5)
-    ax.set(xlabel="time (s)", ylabel="joint angle (rad)", title=f"Joint angles: {title}")
+    ax.set(xlabel="time (s)", ylabel=f"{what} ({unit})", title=f"{what.capitalize()}s: {title}")
     ax.legend()
     _save(fig, path)
+
+
+def angles(result, scenario, title, path):
+    _signals(result, "y", "q", "rad", "joint angle", title, path)
 
 
 def torques(result, scenario, title, path):
-    t, keep = _valid(result)
-    u = result.signals["u"][keep]
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    for i in range(u.shape[1]):
-        ax.plot(t, u[:, i], label=rf"$\tau_{i + 1}$")
-    ax.set(xlabel="time (s)", ylabel="torque (N m)", title=f"Joint torques: {title}")
-    ax.legend()
-    _save(fig, path)
+    _signals(result, "u", r"\tau", "N m", "joint torque", title, path)
 
 
 def parameters_gains(result, scenario, title, path):
