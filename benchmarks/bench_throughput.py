@@ -31,6 +31,8 @@ def parse_args(argv=None):
     p.add_argument("--quick", action="store_true", help="small sizes and subsets (under two minutes)")
     p.add_argument("--devices", type=int, default=2, help="host devices for the sharded rows (default 2)")
     p.add_argument("--lanes", type=int, default=256, help="rollouts integrated at once per device")
+    p.add_argument("--sizes", type=lambda s: [int(x) for x in s.split(",")], default=None,
+                   help="batch sizes of the jaxadapt rows (default 1,10,100,1000,10000; quick: 1000)")
     p.add_argument("--out", type=Path, default=HERE / "results" / "latest.json")
     return p.parse_args(argv)
 
@@ -102,8 +104,8 @@ def main(argv=None):
     if args.devices > 1:
         flag = f"--xla_force_host_platform_device_count={args.devices}"
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
-    import equinox as eqx
     import diffrax
+    import equinox as eqx
     import jax
     import jax.numpy as jnp
     import jaxlib
@@ -122,7 +124,7 @@ def main(argv=None):
     quick = args.quick
     T = 20.0
     BOX = float(np.pi / 3)
-    SIZES = [1000] if quick else [1, 10, 100, 1000, 10000]
+    SIZES = args.sizes or ([1000] if quick else [1, 10, 100, 1000, 10000])
     N_MAX = max(SIZES)
     N_ACC = 8 if quick else 48  # accuracy subset (tight scipy reference)
     N_SCIPY = 2 if quick else 12  # timed scipy loop
@@ -137,24 +139,33 @@ def main(argv=None):
     fields = {f: getattr(sc.design, f) for f in sc.design.__dataclass_fields__}
     design = Design(**{**fields, "realisation": "reduced"})
     sampler = Sampler(q0_low=jnp.full(2, -BOX), q0_high=jnp.full(2, BOX), perturb=0.3)
-    sample = draw_batch(sampler, sc, 0, np.arange(N_MAX))
+    sample = draw_batch(sampler, sc, 0, np.arange(max(N_MAX, 1000)))
     template64 = make_loop(sc.plant, design)
+    template_full = make_loop(sc.plant, Design(**{**fields, "realisation": "full"}))
     state0_all = jax.vmap(lambda init: initial_state(template64, init))(sample.initial)
+    state0_full = jax.vmap(lambda init: initial_state(template_full, init))(sample.initial)
 
     def cast(tree, dtype):
         return jax.tree_util.tree_map(lambda x: x.astype(dtype) if eqx.is_inexact_array(x) else x, tree)
 
-    def batch(n, dtype):
+    def batch(n, dtype, realisation="reduced"):
         take = lambda x: x[:n]  # noqa: E731
-        return cast(jax.tree_util.tree_map(take, sample.plant), dtype), cast(jax.tree_util.tree_map(take, state0_all), dtype)
+        s0 = state0_all if realisation == "reduced" else state0_full
+        return cast(jax.tree_util.tree_map(take, sample.plant), dtype), cast(jax.tree_util.tree_map(take, s0), dtype)
 
     def plant_axes(tmpl):
         none = jax.tree_util.tree_map(lambda _: None, tmpl)
-        return eqx.tree_at(lambda l: l.plant, none, jax.tree_util.tree_map(lambda _: 0, tmpl.plant), is_leaf=lambda x: x is None)
+        return eqx.tree_at(lambda lp: lp.plant, none, jax.tree_util.tree_map(lambda _: 0, tmpl.plant), is_leaf=lambda x: x is None)
 
     def flat(state):
-        """(N, 64) in ClosedLoopState order: the numpy model's layout."""
-        return np.concatenate([np.asarray(x, np.float64).reshape(x.shape[0], -1) for x in jax.tree_util.tree_leaves(state)], axis=1)
+        """(N, 64) in ClosedLoopState order: the numpy model's layout. For full filters,
+        the filter blocks are replaced by their reduced-size counterparts' positions
+        filled with NaN (they are compared on plant, x_hat, B_hat, G_hat and K only)."""
+        leaves = [np.asarray(x, np.float64).reshape(x.shape[0], -1) for x in jax.tree_util.tree_leaves(state)]
+        if leaves[4].shape[1] != 16:  # full realisation: X (2m n^2) and Y (n^3)
+            nan = lambda k: np.full((leaves[0].shape[0], k), np.nan)  # noqa: E731
+            leaves = leaves[:4] + [nan(16), leaves[5], nan(16)]
+        return np.concatenate(leaves, axis=1)
 
     arms = np.stack([np.asarray(getattr(sample.plant, k)) for k in ("L1", "L2", "M1", "M2", "g")], axis=1)
     x0_all = flat(state0_all)
@@ -165,7 +176,7 @@ def main(argv=None):
     def error(x, ref, ok):
         """Largest |x - ref| / (1 + |ref|) over the rollouts `ok` and all 64 states."""
         e = np.abs(x - ref) / (1 + np.abs(ref))
-        return float(np.max(e[ok])) if np.any(ok) else float("nan")
+        return float(np.nanmax(e[ok])) if np.any(ok) else float("nan")
 
     results = {"rows": [], "checks": {}, "accuracy": {}, "targets": {}}
     rows = results["rows"]
@@ -173,12 +184,12 @@ def main(argv=None):
     # ---------------------------------------------------------------- jaxadapt, fast path
     devices = jax.devices()
 
-    def fast_fn(integrator, dtype, n, lanes, n_devices=1):
-        tmpl = cast(template64, dtype)
+    def fast_fn(integrator, dtype, n, lanes, n_devices=1, realisation="reduced"):
+        tmpl = cast(template64 if realisation == "reduced" else template_full, dtype)
         axes = plant_axes(tmpl)
 
         def run(plants, state0):
-            loop = eqx.tree_at(lambda l: l.plant, tmpl, plants)
+            loop = eqx.tree_at(lambda lp: lp.plant, tmpl, plants)
             return simulate_batch(loop, state0, T, integrator, loop_axes=axes, lanes=lanes)
 
         if n_devices > 1:
@@ -189,12 +200,13 @@ def main(argv=None):
                                 check_vma=False)  # fmt: skip
         return jax.jit(run)
 
-    def plain_fn(integrator):
+    def plain_fn(integrator, realisation="reduced"):
         ts = jnp.array([0.0, T])
+        tmpl = template64 if realisation == "reduced" else template_full
 
         def run(plants, state0):
             def one(p, s):
-                r = simulate(eqx.tree_at(lambda l: l.plant, template64, p), s, ts, integrator)
+                r = simulate(eqx.tree_at(lambda lp: lp.plant, tmpl, p), s, ts, integrator)
                 return r.final, r.status, r.num_steps
 
             return jax.vmap(one)(plants, state0)
@@ -220,20 +232,23 @@ def main(argv=None):
             f"{row['us_per_rollout_step']:8.3f} us/rollout-step  {row['rollouts_per_s']:10.1f} rollouts/s")  # fmt: skip
         return row
 
-    def run_fast(integrator, dtype, n, n_devices=1, method=None):
+    def run_fast(integrator, dtype, n, n_devices=1, method=None, realisation="reduced"):
         lanes = min(args.lanes, -(-n // n_devices))
-        fn = fast_fn(integrator, dtype, n, lanes, n_devices)
-        plants, s0 = batch(n, dtype)
+        fn = fast_fn(integrator, dtype, n, lanes, n_devices, realisation)
+        plants, s0 = batch(n, dtype, realisation)
         t_c, wall, out, rss, temp = timed(fn, plants, s0, repeats=REPEATS)
         name = method or ("jaxadapt simulate_batch" + (f" x{n_devices} devices" if n_devices > 1 else ""))
+        if realisation != "reduced":
+            name += f" ({realisation} filters)"
         return record(name, jnp.dtype(dtype).name, integrator, n, t_c, wall, out.final, out.status, out.num_steps, rss, temp,
                       lanes=lanes, devices=n_devices)  # fmt: skip
 
-    def run_plain(integrator, n, batching):
-        fn = plain_fn(Integrator(**{**_integrator_kwargs(integrator), "batching": batching}))
-        plants, s0 = batch(n, jnp.float64)
+    def run_plain(integrator, n, batching, realisation="reduced"):
+        fn = plain_fn(Integrator(**{**_integrator_kwargs(integrator), "batching": batching}), realisation)
+        plants, s0 = batch(n, jnp.float64, realisation)
         t_c, wall, out, rss, temp = timed(fn, plants, s0, repeats=REPEATS)
-        return record(f"jax.vmap(simulate) {batching}", "float64", integrator, n, t_c, wall, out[0], out[1], out[2], rss, temp)
+        name = f"jax.vmap(simulate) {batching}" + (f" ({realisation} filters)" if realisation != "reduced" else "")
+        return record(name, "float64", integrator, n, t_c, wall, out[0], out[1], out[2], rss, temp)
 
     def _integrator_kwargs(i):
         return {k: getattr(i, k) for k in ("solver", "rtol", "atol", "dt", "max_steps", "y_max", "state_max")}
@@ -268,7 +283,7 @@ def main(argv=None):
     # agreement at the same fixed step: numpy batch RK4 vs jaxadapt RK4 over 2 s
     n_chk = 64 if not quick else 16
     plants_c, s0_c = batch(n_chk, jnp.float64)
-    short = jax.jit(lambda p, s: simulate_batch(eqx.tree_at(lambda l: l.plant, template64, p), s, 2.0, Integrator(**FIXED),
+    short = jax.jit(lambda p, s: simulate_batch(eqx.tree_at(lambda lp: lp.plant, template64, p), s, 2.0, Integrator(**FIXED),
                                                 loop_axes=plant_axes(template64)))(plants_c, s0_c)  # fmt: skip
     X_np, _ = rk4_batch(npl, x0_all[:n_chk], arms[:n_chk], 2.0, FIXED["dt"])
     ok = np.asarray(short.status) == 0
@@ -293,6 +308,9 @@ def main(argv=None):
     if not quick:
         run_plain(Integrator(**FIXED), 1000, "vmap")
         run_plain(Integrator(**FIXED), 1000, "unrolled")
+        # the full filter realisation (160 states) against the reduced one (64)
+        run_fast(Integrator(**ADAPTIVE["float64"]), jnp.float64, 1000, realisation="full")
+        run_plain(Integrator(**ADAPTIVE["float64"]), 100, "vmap", realisation="full")
 
     # accuracy of every row on the subset (the adaptive float64 rows must match the reference)
     for row in rows:
@@ -305,7 +323,7 @@ def main(argv=None):
     rk4_errors = {}
     plants_a, s0_a = batch(N_ACC, jnp.float64)
     for h in (0.01,) if quick else (0.01, 0.005, 0.0025, 0.00125):
-        out = jax.jit(lambda p, s: simulate_batch(eqx.tree_at(lambda l: l.plant, template64, p), s, T,
+        out = jax.jit(lambda p, s: simulate_batch(eqx.tree_at(lambda lp: lp.plant, template64, p), s, T,
                                                   Integrator(solver="rk4", dt=h), loop_axes=plant_axes(template64)))(plants_a, s0_a)  # fmt: skip
         rk4_errors[h] = error(flat(out.final), ref, ok_ref & (np.asarray(out.status) == 0))
         if rk4_errors[h] <= 1e-6:
@@ -318,9 +336,9 @@ def main(argv=None):
     log("RK4 error vs reference by h:", rk4_errors)
 
     # ---------------------------------------------------------------- 3. scipy solve_ivp loop
-    scipy_tol = (1e-8, 1e-10)
-    for tol in ((1e-8, 1e-10), (1e-9, 1e-11), (1e-10, 1e-12)):
-        xs = [solve_one(npl, x0_all[i], arms[i], T, *tol) for i in range(min(N_ACC, 8))]
+    # the loosest tolerance that is within 1e-6 of the reference: matched accuracy, fair to scipy
+    for tol in ((1e-6, 1e-8), (1e-7, 1e-9), (1e-8, 1e-10), (1e-9, 1e-11), (1e-10, 1e-12)):
+        xs = [solve_one(npl, x0_all[i], arms[i], T, *tol) for i in range(min(N_ACC, 8 if quick else 16))]
         st = np.array([x[1] for x in xs])
         e = error(np.stack([x[0] for x in xs]), ref[: len(xs)], ok_ref[: len(xs)] & (st == 0))
         scipy_tol = tol
@@ -356,11 +374,11 @@ def main(argv=None):
     def batch_loss(gammas, batching, adjoint):
         """mean over the batch of int |y|^2 dt (trapezoid on a 0.05 s grid)."""
         gamma_k, gamma_theta = gammas
-        loop = eqx.tree_at(lambda l: (l.regulator.gamma, l.observer.gamma), template64, (gamma_k, gamma_theta))
+        loop = eqx.tree_at(lambda lp: (lp.regulator.gamma, lp.observer.gamma), template64, (gamma_k, gamma_theta))
         integ = Integrator(**ADAPTIVE["float64"], batching=batching)
 
         def one(p, s):
-            r = simulate(eqx.tree_at(lambda l: l.plant, loop, p), s, ts_g, integ,
+            r = simulate(eqx.tree_at(lambda lp: lp.plant, loop, p), s, ts_g, integ,
                          saveat_fn=lambda t, x, a: jnp.sum(x.plant[:2] ** 2), adjoint=adjoint)  # fmt: skip
             return jnp.trapezoid(r.states, ts_g)
 
@@ -398,7 +416,7 @@ def main(argv=None):
     sl = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), s0_l)
 
     def vf(p, s):
-        return eqx.tree_at(lambda l: l.plant, template64, p).vector_field(0.0, s, None)
+        return eqx.tree_at(lambda lp: lp.plant, template64, p).vector_field(0.0, s, None)
 
     vf_unrolled = jax.jit(lambda p, s: batch_last(vf, (True, True), lanes)(p, s)).lower(pl, sl).compile()
     vf_plain = jax.jit(jax.vmap(vf)).lower(plants_l, s0_l).compile()
@@ -504,6 +522,10 @@ def main(argv=None):
     return 0
 
 
+def _num(x) -> str:
+    return "-" if x is None or x != x else f"{x:.1e}"
+
+
 def markdown(results) -> str:
     env = results["env"]
     lines = [
@@ -521,7 +543,7 @@ def markdown(results) -> str:
         lines.append(
             f"| {r['method']} | {r['dtype']} | {r['solver']} | {r['tol_or_dt']:g} | {r['N']} | {r['compile_s']:.1f} "
             f"| {r['wall_s']:.3f} | {r['us_per_rollout_step']:.3f} | {r['rollouts_per_s']:.0f} | {r['mean_steps']:.0f} "
-            f"| {r['peak_rss_mb']:.0f} | {r['final_error_vs_ref']:.1e} | {r.get('ratio_to_limit', '')} |"
+            f"| {r['peak_rss_mb']:.0f} | {_num(r['final_error_vs_ref'])} | {r.get('ratio_to_limit', '')} |"
         )
     b = results["baselines"]
     lines += [

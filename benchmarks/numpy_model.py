@@ -66,7 +66,7 @@ class ArmLoop:
     def rhs_batch(self, X, arm):
         plant, xh, Bh, Gh, Xf, K, Yf = self.split(X)
         L1, L2, M1, M2, g = (arm[..., i] for i in range(5))
-        n, m = self.n, self.m
+        m = self.m
         q1, q2, p1, p2 = plant[..., 0], plant[..., 1], plant[..., 2], plant[..., 3]
         y = plant[..., :2]
         u = np.einsum("...ij,...j->...i", K, xh)

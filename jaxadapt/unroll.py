@@ -18,12 +18,18 @@ time, instead of writing the equations a second time:
    `jax.vmap` of a function that calls it uses the fast form, with a `custom_jvp`
    whose tangents come from the plain function (gradients keep the plain path).
 
+4. `simulate_batch`: a whole batch integrated as one batch-last state, every solver
+   step (stages, error norm, step-size rule, divergence test) unrolled the same way,
+   with per-rollout steps and lanes refilled from a queue. This is the fast path for
+   final-state batches; `jax.vmap(simulate)` stays the general one.
+
 Exact up to rounding order: 0 * x is dropped (so a non-finite x times a known zero
 gives 0, not NaN); everything else is the same arithmetic, summed in index order.
 
 **Supported primitives:** elementwise arithmetic and comparisons, `dot_general`,
 `reduce_sum/max/min`, broadcasts, reshapes, slices (static), transposes, `rev`,
-`concatenate`, `stack`, `split`, `iota`, and nested `jit` / `custom_jvp_call` /
+`concatenate`, `stack`, `split`, `iota`, `optimization_barrier` (a fusion boundary:
+the rows are materialised), and nested `jit` / `custom_jvp_call` /
 `custom_vjp_call` / `checkpoint` (evaluated through their bodies). Anything else
 (control flow, gathers) raises `NotImplementedError` naming the primitive: use the
 plain vmapped function there.
@@ -161,7 +167,7 @@ def _obj(shape) -> np.ndarray:
 # ---------------------------------------------------------------- arrays <-> object arrays
 
 
-def to_rows(x, batched: bool, n: int | None = None) -> np.ndarray:
+def to_rows(x, batched: bool) -> np.ndarray:
     """An array as an object array of entries; a batched `x` has its batch axis last."""
     if not isinstance(x, jax.core.Tracer) and not batched:
         x = np.asarray(x)

@@ -44,7 +44,7 @@ def batched_fields(template, plants, states):
 
     def field(wrap):
         def one(plant, state):
-            loop = eqx.tree_at(lambda l: l.plant, template, plant)
+            loop = eqx.tree_at(lambda lp: lp.plant, template, plant)
             return wrap(loop.vector_field)(0.3, state, None)
 
         return jax.jit(jax.vmap(one))
@@ -80,10 +80,10 @@ def test_unrolled_field_with_traced_design():
 
     @jax.jit
     def both(A_m, plants, states):
-        loop = eqx.tree_at(lambda l: l.regulator.A_m, template, A_m)
+        loop = eqx.tree_at(lambda lp: lp.regulator.A_m, template, A_m)
 
         def one(wrap, plant, state):
-            return wrap(eqx.tree_at(lambda l: l.plant, loop, plant).vector_field)(0.0, state, None)
+            return wrap(eqx.tree_at(lambda lp: lp.plant, loop, plant).vector_field)(0.0, state, None)
 
         return jax.vmap(lambda p, s: one(lambda f: f, p, s))(plants, states), jax.vmap(lambda p, s: one(Unrolled, p, s))(
             plants, states
@@ -122,7 +122,7 @@ def _rollouts(template, plants, state0, integrator, t1):
     ts = jnp.array([0.0, t1])
 
     def one(plant, state):
-        r = simulate(eqx.tree_at(lambda l: l.plant, template, plant), state, ts, integrator)
+        r = simulate(eqx.tree_at(lambda lp: lp.plant, template, plant), state, ts, integrator)
         return r.final, r.status, r.num_steps
 
     return jax.jit(jax.vmap(one))(plants, state0)
@@ -152,8 +152,8 @@ def test_tangents_of_unrolled_are_plain():
     states = random_like(state0, jax.random.PRNGKey(5))
 
     def loss(gamma_k, wrap):
-        loop = eqx.tree_at(lambda l: l.regulator.gamma, template, gamma_k)
-        one = lambda p, s: wrap(eqx.tree_at(lambda l: l.plant, loop, p).vector_field)(0.0, s, None)  # noqa: E731
+        loop = eqx.tree_at(lambda lp: lp.regulator.gamma, template, gamma_k)
+        one = lambda p, s: wrap(eqx.tree_at(lambda lp: lp.plant, loop, p).vector_field)(0.0, s, None)  # noqa: E731
         out = jax.vmap(one)(plants, states)
         return sum(jnp.sum(jnp.sin(x)) for x in jax.tree_util.tree_leaves(out))
 
@@ -170,7 +170,7 @@ def test_simulate_batch_fixed_step_equals_vmap_simulate():
     integrator = Integrator(solver="rk4", dt=0.01, y_max=1.0)  # some start or swing beyond 1 rad
     final, status, steps = _rollouts(template, plants, state0, integrator, 2.0)
     assert 0 < int(jnp.sum(status == 1)) < 12
-    out = jax.jit(lambda p, s: simulate_batch(eqx.tree_at(lambda l: l.plant, template, p), s, 2.0, integrator,
+    out = jax.jit(lambda p, s: simulate_batch(eqx.tree_at(lambda lp: lp.plant, template, p), s, 2.0, integrator,
                                               loop_axes=_plant_axes(template), lanes=5))(plants, state0)  # fmt: skip
     np.testing.assert_array_equal(out.status, status)
     np.testing.assert_array_equal(out.num_steps, steps)
@@ -179,7 +179,7 @@ def test_simulate_batch_fixed_step_equals_vmap_simulate():
 
 def test_simulate_batch_adaptive_matches_vmap_simulate(adaptive_reference):
     template, plants, state0, (final, status, steps) = adaptive_reference
-    out = jax.jit(lambda p, s: simulate_batch(eqx.tree_at(lambda l: l.plant, template, p), s, 1.0, Integrator(**ADAPTIVE),
+    out = jax.jit(lambda p, s: simulate_batch(eqx.tree_at(lambda lp: lp.plant, template, p), s, 1.0, Integrator(**ADAPTIVE),
                                               loop_axes=_plant_axes(template), lanes=3))(plants, state0)  # fmt: skip
     np.testing.assert_array_equal(out.status, status)
     # diffrax's step-size rule, up to rounding in the error norm: the same steps within one
@@ -189,7 +189,7 @@ def test_simulate_batch_adaptive_matches_vmap_simulate(adaptive_reference):
 
 def _plant_axes(template):
     none = jax.tree_util.tree_map(lambda _: None, template)
-    return eqx.tree_at(lambda l: l.plant, none, jax.tree_util.tree_map(lambda _: 0, template.plant), is_leaf=lambda x: x is None)
+    return eqx.tree_at(lambda lp: lp.plant, none, jax.tree_util.tree_map(lambda _: 0, template.plant), is_leaf=lambda x: x is None)
 
 
 def test_reduced_realisation_reproduces_full_over_a_rollout():
