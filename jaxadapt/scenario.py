@@ -138,16 +138,21 @@ def load(path) -> Scenario:
     return from_dict(raw)
 
 
-def from_dict(raw: dict) -> Scenario:
-    """Validate a scenario given as nested dicts (the parsed TOML)."""
+def check_keys(raw: dict, schema: dict) -> None:
+    """Refuse sections and keys that `schema` (section -> key -> default) does not know."""
     for section, values in raw.items():
-        if section not in SCHEMA:
-            raise ScenarioError(f"unknown section [{section}] (known: {', '.join(SCHEMA)})")
+        if section not in schema:
+            raise ScenarioError(f"unknown section [{section}] (known: {', '.join(schema)})")
         if not isinstance(values, dict):
             raise ScenarioError(f"[{section}]: expected a table")
         for key in values:
-            if key not in SCHEMA[section]:
-                raise ScenarioError(f"{_field(section, key)}: unknown key (known: {', '.join(SCHEMA[section])})")
+            if key not in schema[section]:
+                raise ScenarioError(f"{_field(section, key)}: unknown key (known: {', '.join(schema[section])})")
+
+
+def from_dict(raw: dict) -> Scenario:
+    """Validate a scenario given as nested dicts (the parsed TOML)."""
+    check_keys(raw, SCHEMA)
     get = lambda s, k: raw.get(s, {}).get(k, SCHEMA[s][k])  # noqa: E731
     given = lambda s, k: k in raw.get(s, {})  # noqa: E731
     cfg = {s: {} for s in SCHEMA}

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..filters import REALISATIONS
 from ..regulator import SWITCHES
-from ..scenario import Scenario, ScenarioError, load
+from ..scenario import Scenario, ScenarioError, check_keys, load
 from ..scenario import number as _number
 from ..simulate import SOLVERS, Integrator, save_times
 from ..sweep.samplers import Sampler
@@ -109,14 +109,7 @@ def load_problem(path) -> Problem:
 
 def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     """Validate a tune file given as nested dicts; `base` is relative to `root`."""
-    for section, values in raw.items():
-        if section not in SCHEMA:
-            raise ScenarioError(f"unknown section [{section}] (known: {', '.join(SCHEMA)})")
-        if not isinstance(values, dict):
-            raise ScenarioError(f"[{section}]: expected a table")
-        for key in values:
-            if key not in SCHEMA[section]:
-                raise ScenarioError(f"{_where(section, key)}: unknown key (known: {', '.join(SCHEMA[section])})")
+    check_keys(raw, SCHEMA)
     get = lambda s, k: raw.get(s, {}).get(k, SCHEMA[s][k])  # noqa: E731
     cfg = {s: {} for s in SCHEMA}
 
