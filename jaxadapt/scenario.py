@@ -126,16 +126,23 @@ class Scenario:
         return self.plant.G, self.plant.B
 
 
-def load(path) -> Scenario:
-    """Read and validate a scenario file."""
+def read_toml(path, field: str | None = None) -> tuple[dict, str]:
+    """(parsed, text) of a TOML file; a missing or malformed file is a ScenarioError
+    naming the file, or the `field` that pointed to it."""
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
+        text = path.read_bytes().decode()
+        return tomllib.loads(text), text
     except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such file") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(f"{path}: not valid TOML ({e})") from None
-    return from_dict(raw)
+        raise ScenarioError(f"{field}: no such file {path}" if field else f"{path}: no such file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        msg = f"{field}: {path} is not valid TOML ({e})" if field else f"{path}: not valid TOML ({e})"
+        raise ScenarioError(msg) from None
+
+
+def load(path) -> Scenario:
+    """Read and validate a scenario file."""
+    return from_dict(read_toml(path)[0])
 
 
 def check_keys(raw: dict, schema: dict) -> None:

@@ -33,7 +33,6 @@ import hashlib
 import json
 import math
 import re
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..scenario import SCHEMA as SCENARIO_SCHEMA
-from ..scenario import Scenario, ScenarioError, from_dict, to_toml
+from ..scenario import Scenario, ScenarioError, from_dict, read_toml, to_toml
 from ..scenario import number as _number
 from .samplers import ARM_PARAMETERS, Sampler
 
@@ -128,13 +127,7 @@ def sha256(path) -> str:
 def load_spec(path) -> SweepSpec:
     """Read and validate a sweep file."""
     path = Path(path)
-    try:
-        text = path.read_bytes()
-        raw = tomllib.loads(text.decode())
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ScenarioError(f"{path}: not valid TOML ({e})") from None
+    raw, _ = read_toml(path)
     return from_spec_dict(raw, path.parent, name=path.stem, path=path)
 
 
@@ -297,12 +290,7 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
         if not isinstance(get("base"), str):
             raise ScenarioError(f"[sweep] base: expected a path, got {get('base')!r}")
         base_path = base_dir / get("base")
-        try:
-            base_raw = tomllib.loads(base_path.read_text())
-        except FileNotFoundError:
-            raise ScenarioError(f"[sweep] base: no such file {base_path}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ScenarioError(f"[sweep] base: {base_path} is not valid TOML ({e})") from None
+        base_raw, _ = read_toml(base_path, "[sweep] base")
         hashes["base"] = {"path": str(base_path), "sha256": sha256(base_path)}
     seed = _number(get("seed"), "[sweep] seed", nonnegative=True, integer=True)
     chunk = _number(get("chunk"), "[sweep] chunk", positive=True, integer=True)

@@ -7,7 +7,6 @@ a wrong type or an out-of-range value raises `ScenarioError` naming the field.
 import dataclasses
 import hashlib
 import math
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +15,7 @@ import numpy as np
 
 from ..filters import REALISATIONS
 from ..regulator import SWITCHES
-from ..scenario import Scenario, ScenarioError, check_keys, load
+from ..scenario import Scenario, ScenarioError, check_keys, load, read_toml
 from ..scenario import number as _number
 from ..simulate import SOLVERS, Integrator, save_times
 from ..sweep.samplers import Sampler
@@ -97,13 +96,7 @@ def _choice(v, where, options):
 
 def load_problem(path) -> Problem:
     path = Path(path)
-    try:
-        text = path.read_text()
-        raw = tomllib.loads(text)
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such file") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(f"{path}: not valid TOML ({e})") from None
+    raw, text = read_toml(path)
     return from_dict(raw, path.parent, path=path, text=text)
 
 
