@@ -32,6 +32,7 @@ from .setup import make_loop as make_loop
 from .setup import perturb_estimates as perturb_estimates
 from .simulate import Integrator as Integrator
 from .simulate import Rollout as Rollout
+from .simulate import Status as Status
 from .simulate import simulate as simulate
 
 __version__ = "0.1.0"

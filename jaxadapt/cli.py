@@ -1,14 +1,34 @@
-"""The `jaxadapt` command: argument parsing only."""
+"""The `jaxadapt` command: argument parsing only.
+
+Errors never show a traceback: a bad file or output path is `jaxadapt: error:
+...` with exit 2, an unexpected failure one line with exit 1 (`--debug` shows
+the traceback).
+"""
 
 import argparse
+import os
 import sys
+
+from .errors import describe
+
+
+def _warn(scenario_warnings):
+    for w in scenario_warnings:
+        print(f"jaxadapt: warning: {w}", file=sys.stderr)
 
 
 def _simulate(args):
+    from .files import check_dir, check_file
     from .run import run, save_npz
     from .scenario import load
 
     scenario = load(args.scenario)
+    check_file(args.out, "--out")
+    if args.plots:
+        from . import plots
+
+        check_dir(args.plots, "--plots", files=[f"{name}.png" for name in plots.FIGURES])
+    _warn(scenario.warnings)
     print(f"simulating {args.scenario} to t1 = {scenario.ts[-1]:g} s ...", flush=True)
     result = run(scenario)
     save_npz(args.out, result, {"A_m": scenario.design.A_m, "G0": scenario.design.G0})
@@ -18,8 +38,6 @@ def _simulate(args):
     if args.plots:
         from pathlib import Path
 
-        from . import plots
-
         Path(args.plots).mkdir(parents=True, exist_ok=True)
         for name, fn in plots.FIGURES.items():
             fn(result, scenario, Path(args.scenario).stem, Path(args.plots) / f"{name}.png")
@@ -28,54 +46,132 @@ def _simulate(args):
 
 
 def _reproduce(args):
-    from .reproduce import reproduce
+    from .files import check_dir
+    from .reproduce import output_files, reproduce
 
+    check_dir(args.out, "--out", files=output_files())
     summary = reproduce(args.out, progress=lambda msg: print(msg, flush=True))
     failed = [k for k, v in summary.items() if not v["settled"]]
     print(f"wrote figures and summary.json to {args.out}" + (f"; NOT settled: {failed}" if failed else "; every scenario settled"))
     return 0 if not failed else 3
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="jaxadapt", description="Adaptive observer-based output-feedback regulation, in JAX.")
+def _common(top: bool) -> argparse.ArgumentParser:
+    """Options accepted before or after the command (a subcommand's default must
+    not overwrite the value given before it, hence SUPPRESS there)."""
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--debug", action="store_true", default=False if top else argparse.SUPPRESS,
+                   help="show the traceback of an unexpected error")
+    p.add_argument("--memory-limit", type=float, metavar="GB", default=None if top else argparse.SUPPRESS,
+                   help="memory a run may plan to use (default: half this machine's memory; "
+                   "also JAXADAPT_MEMORY_LIMIT_GB)")
+    p.add_argument("--no-cache", action="store_true", default=False if top else argparse.SUPPRESS,
+                   help="do not use the persistent compilation cache (default: on, in $JAXADAPT_CACHE_DIR or "
+                   "~/.cache/jaxadapt/jax; also JAXADAPT_CACHE=0)")
+    return p
+
+
+def _host_devices(args) -> str | None:
+    """Before jax starts its backend: the host (CPU) device count. `sweep` and `tune`
+    use one device per core unless `--devices N`. Returns an error message or None."""
+    if args.command not in ("sweep", "tune"):
+        return None
+    cores = os.cpu_count() or 1
+    n = getattr(args, "devices", None)
+    if n is not None and n <= 0:
+        return f"--devices: must be a positive integer, got {n}"
+    flags = os.environ.get("XLA_FLAGS", "")
+    if n is None and "xla_force_host_platform_device_count" in flags:
+        return None  # the user's own setting
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={min(n or cores, cores)}".strip()
+    return None
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="jaxadapt", description="Adaptive observer-based output-feedback regulation, "
+                                     "in JAX.", parents=[_common(True)])
     parser.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("simulate", help="simulate one scenario file")
+    common = [_common(False)]
+    p = sub.add_parser("simulate", help="simulate one scenario file", parents=common)
     p.add_argument("scenario")
-    p.add_argument("--out", required=True, help="RUN.npz to write")
+    p.add_argument("--out", required=True, help="the .npz file to write (exactly this path, whatever its suffix)")
     p.add_argument("--plots", help="folder for PNG plots")
     p.set_defaults(func=_simulate)
-    p = sub.add_parser("reproduce", help="the paper's Section 4: figures and summary.json")
+    p = sub.add_parser("reproduce", help="the paper's Section 4: figures and summary.json", parents=common)
     p.add_argument("--out", default="reproduce", help="output folder (default: ./reproduce)")
     p.set_defaults(func=_reproduce)
     for name, module, helptext in (("sweep", "sweep.cli", "batch Monte-Carlo sweep"), ("tune", "tune.cli", "gradient-based tuning")):
-        p = sub.add_parser(name, help=helptext)
+        p = sub.add_parser(name, help=helptext, parents=common)
         p.add_argument("file")
         p.add_argument("--out", required=True)
         p.add_argument("--resume", action="store_true")
         if name == "sweep":
-            p.add_argument("--devices", type=int, default=None, help="host devices to shard over")
+            p.add_argument("--devices", type=int, default=None,
+                           help="devices to shard over (default: all; on the CPU one per core)")
         p.set_defaults(func=lambda a, module=module: __import__(f"jaxadapt.{module}", fromlist=["main"]).main(a))
-    args = parser.parse_args(argv)
-    if getattr(args, "devices", None):
-        import os
+    return parser
 
-        os.environ["XLA_FLAGS"] = (
-            os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={args.devices}"
-        )
+
+def _check_devices(args) -> str | None:
+    """After the backend started: `--devices` no more than the devices there are
+    (on the CPU: no more than the cores)."""
     import jax
 
-    jax.config.update("jax_enable_x64", not args.float32)
-    from .scenario import ScenarioError
+    n = getattr(args, "devices", None)
+    have = len(jax.devices())
+    if jax.default_backend() == "cpu":
+        have = min(have, os.cpu_count() or 1)
+    if n is not None and n > have:
+        return f"--devices: {n} is more than the {have} {jax.default_backend()} device(s) available"
+    return None
 
+
+def main(argv=None) -> int:
+    saved = {k: os.environ.get(k) for k in ("XLA_FLAGS", "JAXADAPT_MEMORY_LIMIT_GB")}
     try:
-        return args.func(args)
-    except ScenarioError as e:
-        print(f"jaxadapt: error: {e}", file=sys.stderr)
+        return _main(argv)
+    finally:  # an in-process caller (tests) keeps its environment; the backend has started by now
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _main(argv) -> int:
+    args = _parser().parse_args(argv)
+    if args.memory_limit is not None:
+        if not (0 < args.memory_limit < float("inf")):
+            print(f"jaxadapt: error: --memory-limit: must be a positive number of GB, got {args.memory_limit}",
+                  file=sys.stderr)
+            return 2
+        os.environ["JAXADAPT_MEMORY_LIMIT_GB"] = repr(args.memory_limit)
+    message = _host_devices(args)
+    if message:
+        print(f"jaxadapt: error: {message}", file=sys.stderr)
         return 2
+    try:
+        import jax
+
+        jax.config.update("jax_enable_x64", not args.float32)
+        from .cache import enable_cache
+
+        enable_cache(not args.no_cache)
+        message = _check_devices(args)
+        if message:
+            print(f"jaxadapt: error: {message}", file=sys.stderr)
+            return 2
+        return args.func(args)
     except KeyboardInterrupt:
         print("jaxadapt: interrupted", file=sys.stderr)
         return 130
+    except Exception as e:
+        message, code, known = describe(e, args.command)
+        if args.debug and not (known and code == 2):
+            raise
+        print(f"jaxadapt: error: {message}", file=sys.stderr)
+        return code
 
 
 if __name__ == "__main__":

@@ -1,5 +1,14 @@
-"""Design helpers: observer gain, observer-form truth, matching gain, SPR pair, certificate."""
+"""Design helpers: observer gain, observer-form truth, matching gain, SPR pair, certificate.
 
+The design computations run as one compiled program each (`jax.jit`): called eagerly,
+at scenario load, op by op they would compile about a hundred tiny programs (most of
+a start-up's time); compiled whole they give the same bits and are cached on disk by
+the command line (jaxadapt.cache). Under an outer trace (tuning) they are inlined.
+"""
+
+import functools
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -37,11 +46,16 @@ def place_observer_poles(A: Float[Array, "n n"], C: Float[Array, "m n"], poles) 
     many G0 that give the same spectrum when m > 1. Differentiable in `poles`.
     """
     starts = _blocks(C)  # C's structure must be concrete (it is the designer's choice), A and poles may be traced
-    A, C, poles = jnp.asarray(A), jnp.asarray(C), jnp.asarray(poles)
-    n, m = A.shape[0], C.shape[0]
-    if poles.shape != (n,):
-        raise ValueError(f"poles must have {n} entries, got shape {poles.shape}")
-    starts = starts + [n]
+    n = jnp.shape(A)[0]
+    if jnp.shape(poles) != (n,):
+        raise ValueError(f"poles must have {n} entries, got shape {jnp.shape(poles)}")
+    return _ackermann(A, poles, tuple(starts + [n]))
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _ackermann(A, poles, starts: tuple):
+    A, poles = jnp.asarray(A), jnp.asarray(poles)
+    n, m = A.shape[0], len(starts) - 1
     G0 = jnp.zeros((n, m), A.dtype)
     for i in range(m):
         a, b = starts[i], starts[i + 1]
@@ -56,6 +70,7 @@ def place_observer_poles(A: Float[Array, "n n"], C: Float[Array, "m n"], poles) 
     return G0
 
 
+@jax.jit
 def to_observer_form(A_p, B_p, C_p, A, C) -> tuple[Float[Array, "n m"], Float[Array, "n m"], Float[Array, "n n"]]:
     """(G, B, T) with x = T x_p turning the observable plant (A_p, B_p, C_p) into form (2):
     T A_p T^-1 = A + G C, C_p T^-1 = C, B = T B_p. Solved as the linear system
@@ -77,11 +92,13 @@ def to_observer_form(A_p, B_p, C_p, A, C) -> tuple[Float[Array, "n m"], Float[Ar
     return G, T @ B_p, T
 
 
+@jax.jit
 def arm_truth(arm: TwoLinkArm, A, C):
     """The arm's true (G, B, T) in the observer's coordinates (linearised at q = 0)."""
     return to_observer_form(*arm.linearisation(), A, C)
 
 
+@jax.jit
 def arm_reference_model(T: Float[Array, "4 4"], poles) -> Float[Array, "4 4"]:
     """A_m that makes each joint obey q'' = -kp q - kd q' with the given poles
     (joint 1: poles[0:2], joint 2: poles[2:4]), written in the observer's
@@ -95,6 +112,7 @@ def arm_reference_model(T: Float[Array, "4 4"], poles) -> Float[Array, "4 4"]:
     return T @ A_cl @ jnp.linalg.inv(T)
 
 
+@jax.jit
 def matching_gain(A, C, G, B, A_m) -> tuple[Float[Array, "m n"], Scalar]:
     """K* = B^+ (A_m - A - G C) of (11) and the residual ||A + G C + B K* - A_m||_F."""
     target = jnp.asarray(A_m) - jnp.asarray(A) - jnp.asarray(G) @ jnp.asarray(C)
@@ -111,6 +129,7 @@ def solve_lyapunov(A: Float[Array, "n n"], Q: Float[Array, "n n"]) -> Float[Arra
     return 0.5 * (P + P.T)
 
 
+@jax.jit
 def spr_pair(A_m, C, Q) -> tuple[Float[Array, "n n"], Float[Array, "n m"], Scalar]:
     """The SPR construction of (16): P from A_m^T P + P A_m = -Q, D = P^-1 C^T,
     and the supremum of admissible mu, lambda_min(P^-1/2 Q P^-1/2) / 2."""
@@ -123,20 +142,60 @@ def spr_pair(A_m, C, Q) -> tuple[Float[Array, "n n"], Float[Array, "n m"], Scala
     return P, D, mu_sup
 
 
-def certificate_margin(P, mu, C, sigma0, Yi: Float[Array, "n n n"], B_hat, K) -> Scalar:
-    """Theorem 3's sufficient condition (35) along a trajectory (B_d := B_hat_d):
+def safe_sqrt(x):
+    """sqrt with a zero (not infinite) derivative at 0, so reverse mode stays finite."""
+    pos = x > 1e-300
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
-    mu lambda_min(P) - ||P Y B_d B_d^T Y^T C^T C|| - sigma0 ||P Y B_d k|| ||C||,
+
+def lambda_max_sym(S: Float[Array, "m m"]) -> Scalar:
+    """The largest eigenvalue of a symmetric matrix: closed form for m <= 2 (plain
+    arithmetic, which the unrolled batch layout and reverse mode both need),
+    `eigvalsh` beyond."""
+    m = S.shape[0]
+    if m == 1:
+        return S[0, 0]
+    if m == 2:
+        a, b, c = S[0, 0], 0.5 * (S[0, 1] + S[1, 0]), S[1, 1]
+        return 0.5 * (a + c) + safe_sqrt(0.25 * (a - c) ** 2 + b**2)
+    return jnp.linalg.eigvalsh(S)[-1]
+
+
+class Certificate(eqx.Module):
+    """The left side of Theorem 3's condition (35) along a trajectory (B_d := B_hat_d):
+
+        mu lambda_min(P) - ||P Y B_d B_d^T Y^T C^T C|| - sigma0 ||P Y B_d k|| ||C||,
 
     with Y B_d = [Y_1 B_hat, ..., Y_n B_hat] and Y B_d k = sum_i Y_i B_hat K[:, i].
-    Positive means the certificate holds at that instant."""
-    YB = jnp.einsum("ijk,kl->jil", Yi, B_hat).reshape(Yi.shape[1], -1)  # n x (n m)
-    YBk = jnp.einsum("ijk,ki->j", Yi, B_hat @ K)
-    lam = jnp.linalg.eigvalsh(P)[0]
-    first = jnp.linalg.norm(P @ YB @ YB.T @ C.T @ C, ord=2)
-    second = sigma0 * jnp.linalg.norm(P @ YBk) * jnp.linalg.norm(C, ord=2)
-    return mu * lam - first - second
+    The constants of P and C are computed once; the spectral norm is the square root
+    of the largest eigenvalue of an m x m Gram matrix (closed form for m <= 2), so the
+    margin is plain arithmetic with finite gradients everywhere (Y = 0 at t = 0)."""
 
+    P: Float[Array, "n n"]
+    L: Float[Array, "m m"]  # C C^T = L L^T
+    offset: Scalar  # mu lambda_min(P)
+    second: Scalar  # sigma0 ||C||_2
+
+    def __init__(self, P, mu, C, sigma0):
+        self.P = jnp.asarray(P)
+        CC = jnp.asarray(C) @ jnp.asarray(C).T
+        self.L = jnp.linalg.cholesky(CC)
+        self.offset = mu * jnp.linalg.eigvalsh(self.P)[0]
+        self.second = sigma0 * jnp.sqrt(lambda_max_sym(CC))
+
+    def __call__(self, C, Yi: Float[Array, "n n n"], B_hat, K) -> Scalar:
+        YiB = jnp.einsum("ijk,kl->ijl", Yi, B_hat)  # Y_i B_hat
+        S = jnp.einsum("ijl,ial->ja", YiB, jnp.einsum("aj,ijl->ial", C, YiB))  # Y B_d B_d^T Y^T C^T
+        NL = self.P @ S @ self.L  # ||P S C||_2^2 = lambda_max((P S L)^T (P S L))
+        first = safe_sqrt(lambda_max_sym(NL.T @ NL))
+        v = self.P @ jnp.einsum("ijl,li->j", YiB, K)
+        return self.offset - first - self.second * safe_sqrt(jnp.sum(v**2))
+
+
+def certificate_margin(P, mu, C, sigma0, Yi: Float[Array, "n n n"], B_hat, K) -> Scalar:
+    """The margin of Theorem 3's condition (35) at one instant (see `Certificate`).
+    Positive means the certificate holds at that instant."""
+    return Certificate(P, mu, C, sigma0)(C, Yi, B_hat, K)
 
 
 def nominal_initialisation(arm: TwoLinkArm, A, C, A_m) -> tuple[Float[Array, "4 2"], Float[Array, "4 2"], Float[Array, "2 4"]]:

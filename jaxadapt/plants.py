@@ -5,6 +5,7 @@ import abc
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._types import Array, Float, Scalar
 
@@ -36,8 +37,10 @@ class TwoLinkArm(AbstractPlant):
     def __check_init__(self):
         for name in ("L1", "L2", "M1", "M2", "g"):
             value = getattr(self, name)
-            ok = jnp.all(value > 0) & jnp.all(jnp.isfinite(value))
-            if not isinstance(ok, jax.core.Tracer) and not bool(ok):  # traced values are checked upstream
+            if isinstance(value, jax.core.Tracer):  # traced values are checked upstream
+                continue
+            value = np.asarray(value)  # numpy: a check at construction compiles nothing
+            if not (np.all(value > 0) and np.all(np.isfinite(value))):
                 raise ValueError(f"TwoLinkArm.{name} must be positive and finite, got {value}")
 
     def mass_matrix(self, q2) -> tuple:

@@ -1,10 +1,18 @@
-"""Figures in the style of the paper's Figures 3-9."""
+"""Figures in the style of the paper's Figures 3-9.
+
+Every figure shows the whole run; when the run is much longer than its
+transient, a second panel zooms on the transient (`transient_window`).
+"""
+
+import math
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+from .files import atomic_write  # noqa: E402
 
 
 def _valid(result):
@@ -14,19 +22,48 @@ def _valid(result):
 
 def _save(fig, path):
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     plt.close(fig)
+
+
+def transient_window(result, t_end: float) -> float | None:
+    """The span worth a zoomed panel: twice the settling time (at least 2 s), rounded
+    up to a whole second; None when that is more than a third of the run."""
+    st = result.summary.get("settling_time", math.inf)
+    if st is None or not math.isfinite(st):
+        return None
+    window = float(math.ceil(max(2.0, 2.0 * st)))
+    return window if window <= t_end / 3 else None
+
+
+def _panels(result, t, rows, height, width=6.0):
+    """(fig, axes[rows, columns]): a transient column first when it is worth one."""
+    window = transient_window(result, float(t[-1]))
+    cols = 1 if window is None else 2
+    fig, axes = plt.subplots(rows, cols, figsize=(width * cols + 1.5, height * rows), squeeze=False)
+    for ax in axes[:, -1]:
+        ax.set_xlim(t[0], t[-1])
+        ax.set_title("whole run", fontsize=9, loc="left")
+    if window is not None:
+        for ax in axes[:, 0]:
+            ax.set_xlim(t[0], window)
+            ax.set_title(f"transient: first {window:g} s", fontsize=9, loc="left")
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    return fig, axes
 
 
 def _signals(result, key, label, unit, what, title, path):
     t, keep = _valid(result)
     x = result.signals[key][keep]
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    for i in range(x.shape[1]):
-        ax.plot(t, x[:, i], label=f"${label}_{i + 1}$")
-    ax.axhline(0, color="k", lw=0.5)
-    ax.set(xlabel="time (s)", ylabel=f"{what} ({unit})", title=f"{what.capitalize()}s: {title}")
-    ax.legend()
+    fig, axes = _panels(result, t, 1, 3.6)
+    for ax in axes[0]:
+        for i in range(x.shape[1]):
+            ax.plot(t, x[:, i], label=f"${label}_{i + 1}$")
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set(ylabel=f"{what} ({unit})")
+    axes[0, -1].legend()
+    fig.suptitle(f"{what.capitalize()}s: {title}")
     _save(fig, path)
 
 
@@ -38,24 +75,35 @@ def torques(result, scenario, title, path):
     _signals(result, "u", r"\tau", "N m", "joint torque", title, path)
 
 
+def _num(v: float) -> str:
+    return "0" if abs(v) < 1e-9 else f"{v:.3g}"  # round-off zeros of the Kronecker structure
+
+
 def parameters_gains(result, scenario, title, path):
-    """Each estimate and gain as its change from the initial value (left) and in
-    absolute terms (right), over the first 20 s where the adaptation happens."""
+    """Each nonzero entry of B_hat, G_hat and K as its change from the initial value,
+    one row per matrix; the legend names each entry [i, j] (1-based) with its
+    initial and final values."""
     t, keep = _valid(result)
     st = result.rollout.states
-    window = t <= min(t[-1], 20.0)
-    fig, axes = plt.subplots(3, 2, figsize=(10, 8), sharex=True)
+    fig, axes = _panels(result, t, 3, 2.8)
     names = {"B_hat": r"$\hat B$", "G_hat": r"$\hat G$", "K": "$K$"}
     for row, (name, x) in zip(axes, (("B_hat", st.B_hat), ("G_hat", st.G_hat), ("K", st.K))):
-        x = np.asarray(x)[keep].reshape(len(t), -1)
-        nz = np.any(np.abs(x) > 1e-12, axis=0)
-        row[0].plot(t[window], (x - x[0])[window][:, nz], lw=1)
-        row[0].set(ylabel=f"{names[name]}(t) - {names[name]}(0)")
-        row[1].plot(t[window], x[window][:, nz], lw=1)
-        row[1].set(ylabel=f"{names[name]} entries")
-    fig.suptitle(f"Estimates and gains: {title}")
-    for ax in axes[-1]:
-        ax.set_xlabel("time (s)")
+        x = np.asarray(x)[keep]
+        shape = x.shape[1:]
+        x = x.reshape(len(t), -1)
+        nz = np.flatnonzero(np.any(np.abs(x) > 1e-12, axis=0))
+        for c, j in enumerate(nz):
+            i, k = np.unravel_index(j, shape)
+            label = f"[{i + 1},{k + 1}]  {_num(x[0, j])} → {_num(x[-1, j])}"
+            for ax in row:
+                ax.plot(t, x[:, j] - x[0, j], lw=1, color=f"C{c % 10}", ls="-" if c < 10 else "--",
+                        label=label if ax is row[-1] else None)
+        for ax in row:
+            ax.axhline(0, color="k", lw=0.5)
+        row[0].set_ylabel(f"{names[name]}(t) - {names[name]}(0)")
+        row[-1].legend(title=f"{names[name]} entry  (0) → (end)", fontsize=7, title_fontsize=7,
+                       loc="center left", bbox_to_anchor=(1.01, 0.5), ncol=1 if len(nz) <= 8 else 2)
+    fig.suptitle(f"Estimates and gains, change from the initial value: {title}")
     _save(fig, path)
 
 

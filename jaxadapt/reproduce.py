@@ -1,13 +1,15 @@
 """The paper's Section 4 (Figures 3-9) on the project's default design constants."""
 
 import json
+import sys
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from . import plots
-from .run import atomic_write, run, save_npz
+from .files import atomic_write
+from .run import run, save_npz
 from .scenario import load
 
 #: scenario file -> (title, figures it reproduces)
@@ -21,6 +23,12 @@ SCENARIOS = {
 
 def scenario_path(name: str) -> Path:
     return Path(str(resources.files("jaxadapt") / "scenarios" / f"{name}.toml"))
+
+
+def output_files() -> list[str]:
+    """Every file `reproduce` writes into its folder."""
+    names = [f"{name}.npz" for name in SCENARIOS] + [f"{fig}.png" for _, figs in SCENARIOS.values() for fig in figs]
+    return names + ["summary.json"]
 
 
 def reproduce(out, progress=print) -> dict:
@@ -49,7 +57,10 @@ def reproduce(out, progress=print) -> dict:
             "min_certificate_margin": s["min_certificate_margin"],
             "horizon": float(scenario.ts[-1]),
             "random_init": scenario.config["random_init"] if "random" in name else None,
+            "warnings": list(scenario.warnings),  # e.g. K0 <= ||k*|| (docs/design.md); also printed on stderr
         }
+        for w in scenario.warnings:
+            print(f"jaxadapt: warning: {name}: {w}", file=sys.stderr)
         st = summary[name]["settling_time"]
         progress(
             f"      status {s['status']}, settling time {'never' if st is None else f'{st:.2f} s'}, "

@@ -1,13 +1,12 @@
 """Running one scenario: integrate, summarise, save."""
 
-import os
-import tempfile
-from pathlib import Path
-
 import equinox as eqx
 import jax
 import numpy as np
 
+from .cache import cacheable_checks
+from .files import atomic_write as atomic_write
+from .files import write_npz
 from .metrics import summarise_trace, trace_fn
 from .scenario import Scenario
 from .setup import initial_state, make_loop
@@ -22,8 +21,8 @@ def _solve(plant, design, initial, ts, integrator, truth):
     trace = jax.vmap(f)(rollout.ts, rollout.states)
     r = rollout
     summary = summarise_trace(r.ts, trace, r.valid, f(r.t_final, r.final), r.status, r.t_final, r.num_steps, truth)
-    signals = {k: trace[k] for k in ("y", "u", "e1")}
-    return rollout, signals, trace["margin"], summary
+    signals = {k: getattr(trace, k) for k in ("y", "u", "e1")}
+    return rollout, signals, trace.margin, summary
 
 
 class Result(eqx.Module):
@@ -37,31 +36,17 @@ class Result(eqx.Module):
 
 def run(scenario: Scenario) -> Result:
     """Simulate a scenario on its own settings."""
-    rollout, sig, margin, summary = _solve(
-        scenario.plant, scenario.design, scenario.initial, scenario.ts, scenario.integrator, scenario.truth
-    )
-    summary = {k: v.item() for k, v in jax.device_get(summary).items()}
+    with cacheable_checks():  # the save grid is validated by the scenario loader
+        rollout, sig, margin, summary = _solve(
+            scenario.plant, scenario.design, scenario.initial, scenario.ts, scenario.integrator, scenario.truth
+        )
+    summary = {k: v.item() for k, v in jax.device_get(summary)._asdict().items()}
     summary["status"] = status_name(summary["status"])
     return Result(jax.device_get(rollout), jax.device_get(sig), np.asarray(margin), summary)
 
 
-def atomic_write(path, write):
-    """Call write(tmp_path) then rename onto `path`: a reader never sees half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_npz(path, result: Result, loop_matrices) -> None:
-    """RUN.npz: the valid part of the trajectory (an early stop truncates it)."""
+    """RUN.npz at exactly `path`: the valid part of the trajectory (an early stop truncates it)."""
     r, s = result.rollout, result.signals
     keep = np.asarray(r.valid)
     data = {
@@ -79,4 +64,4 @@ def save_npz(path, result: Result, loop_matrices) -> None:
         "t_final": np.array(float(r.t_final)),
         **{k: np.asarray(v) for k, v in loop_matrices.items()},
     }
-    atomic_write(path, lambda tmp: np.savez(tmp, **data))
+    write_npz(path, data)  # exactly `path`, whatever its suffix

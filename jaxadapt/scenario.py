@@ -28,6 +28,11 @@ PAPER_OBSERVER_POLES = [-3.0, -4.0, -5.0, -6.0]
 #: default reference model: each joint q'' = -9 q - 6 q' (double pole at -3)
 DEFAULT_REFERENCE_POLES = [-3.0, -3.0, -3.0, -3.0]
 REQUIRED = object()
+#: integer fields are bounded where jax would overflow (PRNG seeds are 32-bit here)
+SEED_LIMIT = 2**32
+#: numbers larger in magnitude are refused as absurd (they overflow the design computations)
+MAX_MAGNITUDE = 1e12
+MAX_STEPS_LIMIT = 2**31
 
 #: section -> key -> default (REQUIRED, None = derived, or a value)
 SCHEMA: dict[str, dict[str, Any]] = {
@@ -69,6 +74,8 @@ def number(value, where, *, positive=False, nonnegative=False, integer=False, be
         raise ScenarioError(f"{where}: expected a number, got {value!r}")
     if not math.isfinite(value):
         raise ScenarioError(f"{where}: must be finite, got {value!r}")
+    if abs(value) > MAX_MAGNITUDE:
+        raise ScenarioError(f"{where}: {value!r} is absurdly large (the limit is {MAX_MAGNITUDE:g} in magnitude)")
     if integer and int(value) != value:
         raise ScenarioError(f"{where}: expected an integer, got {value!r}")
     if positive and value <= 0:
@@ -80,19 +87,40 @@ def number(value, where, *, positive=False, nonnegative=False, integer=False, be
     return int(value) if integer else float(value)
 
 
+def _numeric(value) -> bool:
+    """Numbers, or nested lists of numbers (no strings or booleans)."""
+    if isinstance(value, list | tuple):
+        return all(_numeric(v) for v in value)
+    if hasattr(value, "dtype"):
+        return np.asarray(value).dtype.kind in "fiu"
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
 def _array(value, where, shape):
+    """A finite float array of `shape` (None: any non-empty shape)."""
+    wanted = "" if shape is None else f" of shape {tuple(shape)}"
+    if not _numeric(value):
+        raise ScenarioError(f"{where}: expected a numeric array{wanted}, got {value!r}")
     try:
         arr = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ScenarioError(f"{where}: expected a numeric array of shape {shape}") from None
-    if arr.shape != tuple(shape):
+    except (TypeError, ValueError):  # ragged nested lists
+        raise ScenarioError(f"{where}: expected a numeric array{wanted}, got a ragged {value!r}") from None
+    if shape is None:
+        if arr.size == 0:
+            raise ScenarioError(f"{where}: empty")
+    elif arr.shape != tuple(shape):
         raise ScenarioError(f"{where}: expected shape {tuple(shape)}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise ScenarioError(f"{where}: must be finite (found NaN or inf)")
+    if np.any(np.abs(arr) > MAX_MAGNITUDE):
+        raise ScenarioError(f"{where}: has absurdly large entries (the limit is {MAX_MAGNITUDE:g} in magnitude)")
     return arr
 
 
 def _hurwitz(M, where):
+    M = np.asarray(M)
+    if not np.all(np.isfinite(M)):
+        raise ScenarioError(f"{where}: not finite (the inputs it is computed from are too extreme)")
     worst = float(np.max(np.linalg.eigvals(M).real))
     if worst >= 0:
         raise ScenarioError(f"{where}: must be Hurwitz, but has an eigenvalue with real part {worst:.4g}")
@@ -116,6 +144,7 @@ class Scenario:
     integrator: Integrator
     ts: np.ndarray
     nominal: Any  # the designer's model: (G, B, T) of the nominal arm, or None
+    warnings: tuple[str, ...] = ()  # valid but questionable settings (printed on stderr, kept in summaries)
 
     @property
     def truth(self):
@@ -135,6 +164,12 @@ def read_toml(path, field: str | None = None) -> tuple[dict, str]:
         return tomllib.loads(text), text
     except FileNotFoundError:
         raise ScenarioError(f"{field}: no such file {path}" if field else f"{path}: no such file") from None
+    except IsADirectoryError:
+        msg = f"{path} is a directory, not a file"
+        raise ScenarioError(f"{field}: {msg}" if field else f"{path}: is a directory, not a file") from None
+    except OSError as e:
+        msg = f"cannot read {path} ({e.strerror or e})"
+        raise ScenarioError(f"{field}: {msg}" if field else f"{path}: {msg}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         msg = f"{field}: {path} is not valid TOML ({e})" if field else f"{path}: not valid TOML ({e})"
         raise ScenarioError(msg) from None
@@ -165,17 +200,17 @@ def from_dict(raw: dict) -> Scenario:
     cfg = {s: {} for s in SCHEMA}
 
     # ---- observer's structure first: it fixes n and m
-    A = _array(get("observer", "A"), _field("observer", "A"), np.shape(get("observer", "A")))
+    A = _array(get("observer", "A"), _field("observer", "A"), None)
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise ScenarioError(f"{_field('observer', 'A')}: must be square, got shape {A.shape}")
     n = A.shape[0]
-    C = np.array(get("observer", "C"), dtype=float) if np.ndim(get("observer", "C")) == 2 else None
-    if C is None or C.shape[1] != n:
-        raise ScenarioError(f"{_field('observer', 'C')}: expected shape (m, {n})")
-    C = _array(C, _field("observer", "C"), C.shape)
+    C = _array(get("observer", "C"), _field("observer", "C"), None)
+    if C.ndim != 2 or C.shape[1] != n:
+        raise ScenarioError(f"{_field('observer', 'C')}: expected shape (m, {n}), got {C.shape}")
     m = C.shape[0]
-    obs = np.vstack([C @ np.linalg.matrix_power(A, k) for k in range(n)])
-    if np.linalg.matrix_rank(obs) < n:
+    with np.errstate(all="ignore"):
+        obs = np.vstack([C @ np.linalg.matrix_power(A, k) for k in range(n)])
+    if not np.all(np.isfinite(obs)) or np.linalg.matrix_rank(obs) < n:
         raise ScenarioError("[observer] C: (C, A) must be observable")
     cfg["observer"].update(A=A, C=C)
 
@@ -195,6 +230,8 @@ def from_dict(raw: dict) -> Scenario:
         plant = TwoLinkArm(**p)
         plant_state = np.concatenate([q0, qdot0])
         nominal = arm_truth(TwoLinkArm(g=p["g"]), A, C)  # the designer's model: L = M = 1
+        if not all(np.all(np.isfinite(np.asarray(x))) for x in nominal):
+            raise ScenarioError(f"[plant] g: the nominal arm's linearisation is not finite at g = {p['g']!r}")
         cfg["plant"].update(p, q0=q0, qdot0=qdot0)
     else:
         for k in ("G", "B"):
@@ -275,6 +312,8 @@ def from_dict(raw: dict) -> Scenario:
     cc["Q"] = Q
     _, _, mu_sup = spr_pair(A_m, C, Q)
     mu_sup = float(mu_sup)
+    if not (math.isfinite(mu_sup) and mu_sup > 0):
+        raise ScenarioError(f"[controller] A_m, Q: the SPR construction (16) fails for them (mu's bound is {mu_sup})")
     if given("controller", "mu"):
         mu = number(get("controller", "mu"), _field("controller", "mu"), positive=True)
         if mu >= mu_sup:
@@ -295,14 +334,16 @@ def from_dict(raw: dict) -> Scenario:
     sc["dt"] = None if get("simulation", "dt") is None else sim("dt", positive=True)
     if sc["solver"] == "rk4" and sc["dt"] is None:
         raise ScenarioError("[simulation] dt: solver 'rk4' is fixed-step and needs dt")
-    sc["max_steps"] = sim("max_steps", positive=True, integer=True)
+    sc["max_steps"] = sim("max_steps", positive=True, integer=True, below=MAX_STEPS_LIMIT)
     sc["y_max"] = sim("y_max", positive=True) if given("simulation", "y_max") else (math.pi if nominal is not None else 1e3)
     sc["state_max"] = sim("state_max", positive=True)
     sc["realisation"] = _choice(get("simulation", "realisation"), _field("simulation", "realisation"), REALISATIONS)
+    check_save_grid(sc["t1"], sc["save_dt"], n, m, plant_state.shape[0], sc["realisation"], "[simulation] t1, save_dt")
 
     # ---- random initial estimates
     rc = cfg["random_init"]
-    rc["seed"] = number(get("random_init", "seed"), _field("random_init", "seed"), nonnegative=True, integer=True)
+    rc["seed"] = number(get("random_init", "seed"), _field("random_init", "seed"), nonnegative=True, integer=True,
+                        below=SEED_LIMIT)
     for key in ("spread_B_hat", "spread_G_hat", "spread_K"):
         rc[key] = number(get("random_init", key), _field("random_init", key), nonnegative=True)
 
@@ -319,7 +360,51 @@ def from_dict(raw: dict) -> Scenario:
         solver=sc["solver"], rtol=sc["rtol"], atol=sc["atol"], dt=sc["dt"], max_steps=sc["max_steps"],
         y_max=sc["y_max"], state_max=sc["state_max"],
     )
-    return Scenario(cfg, plant, design, initial, integrator, save_times(sc["t1"], sc["save_dt"]), nominal)
+    warnings = k0_warnings(A, C, plant, A_m, cc["K0"], nominal)
+    return Scenario(cfg, plant, design, initial, integrator, save_times(sc["t1"], sc["save_dt"]), nominal, warnings)
+
+
+def check_save_grid(t1, save_dt, n, m, p, realisation, where) -> int:
+    """Refuse a save grid that overflows or whose saved states and signals would
+    not fit the memory limit (`jaxadapt.limits`); returns its length."""
+    from . import limits
+
+    count = limits.save_count(t1, save_dt, where)
+    per_time = limits.state_size(n, m, p, realisation) + limits.trace_size(n, m)
+    limits.check_memory(
+        limits.COPIES * count * per_time * limits.ITEM, f"the save grid ({count:,} times x {per_time} values)", where
+    )
+    return count
+
+
+def k0_warnings(A, C, plant, A_m, K0, nominal=None) -> tuple[str, ...]:
+    """Theorem 3 assumes K0 > ||k*||, k* = vec(K*) of the plant's matching gain (the
+    arm: linearised at the upright). Smaller K0 is allowed (docs/design.md) but warned of."""
+    if not isinstance(plant, TwoLinkArm):
+        G, B = plant.G, plant.B
+    elif nominal is not None and all(float(getattr(plant, k)) == 1.0 for k in ("L1", "L2", "M1", "M2")):
+        G, B = nominal[0], nominal[1]  # the nominal arm: already linearised
+    else:
+        try:
+            G, B = arm_truth(plant, A, C)[:2]
+        except ValueError:  # LinAlgError: a singular mass matrix
+            G = B = np.full((1, 1), np.nan)
+    G, B = np.asarray(G), np.asarray(B)
+    if not (np.all(np.isfinite(G)) and np.all(np.isfinite(B))):
+        raise ScenarioError("[plant] L1, L2, M1, M2: the arm's linearisation at the upright is not finite "
+                            "(its mass matrix is singular there)")
+    target = np.asarray(A_m) - np.asarray(A) - G @ np.asarray(C)
+    K = np.linalg.pinv(B) @ target  # design.matching_gain, in numpy
+    if np.linalg.norm(B @ K - target) > 1e-8 * max(1.0, float(np.linalg.norm(A_m))):
+        return ()  # no matching gain exists: nothing to compare K0 with
+    norm = float(np.linalg.norm(K))
+    if K0 > norm:
+        return ()
+    return (
+        f"[controller] K0: {K0:g} is not above ||k*|| = {norm:.4g} (the plant's matching gain); "
+        "Theorem 3 assumes K0 > ||k*||, and the sigma-modification acts whenever ||k|| > K0, "
+        "so K(t) is pulled away from K*",
+    )
 
 
 def _toml_value(v) -> str:

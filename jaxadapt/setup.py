@@ -41,8 +41,12 @@ class Design(eqx.Module):
             if getattr(self, name).shape[-len(shape):] != shape:
                 raise ValueError(f"Design.{name} must have shape {shape}, got {getattr(self, name).shape}")
         for name in ("A0", "A_m"):
-            M = self.A + self.G0 @ self.C if name == "A0" else self.A_m
-            if not isinstance(M, jax.core.Tracer) and M.ndim == 2 and np.max(np.linalg.eigvals(np.asarray(M)).real) >= 0:
+            parts = (self.A, self.G0, self.C) if name == "A0" else (self.A_m,)
+            if any(isinstance(x, jax.core.Tracer) for x in parts):
+                continue
+            A, G0, C = (np.asarray(x) for x in (self.A, self.G0, self.C))  # numpy: nothing to compile
+            M = A + G0 @ C if name == "A0" else np.asarray(self.A_m)
+            if M.ndim == 2 and np.max(np.linalg.eigvals(M).real) >= 0:
                 raise ValueError(f"Design: {'A + G0 C' if name == 'A0' else 'A_m'} must be Hurwitz")
 
 

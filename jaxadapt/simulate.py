@@ -1,5 +1,6 @@
 """Integrating the closed loop with diffrax; rollout statuses."""
 
+import enum
 from collections.abc import Callable
 from typing import ClassVar
 
@@ -14,6 +15,28 @@ from .closed_loop import ClosedLoop, ClosedLoopState
 
 STATUSES = ("ok", "diverged", "max_steps")
 OK, DIVERGED, MAX_STEPS = 0, 1, 2
+
+
+class Status(enum.IntEnum):
+    """A rollout's status, named on the host side (like diffrax's `RESULTS`).
+
+    Inside `jit` and `vmap` a status stays an integer array (0, 1, 2);
+    `Status(rollout.status)` or `rollout.status_name` names it, and it prints as
+    "ok", "diverged" or "max_steps"."""
+
+    ok = OK
+    diverged = DIVERGED
+    max_steps = MAX_STEPS
+
+    def __str__(self) -> str:
+        return self.name
+
+    @classmethod
+    def _missing_(cls, value):
+        try:  # a 0-d numpy or jax array
+            return cls(int(value))
+        except (TypeError, ValueError):
+            return None
 
 
 class RK4(diffrax.AbstractERK):
@@ -81,6 +104,14 @@ class Rollout(eqx.Module):
     t_final: Scalar
     status: Int[Array, ""]
     num_steps: Int[Array, ""]
+
+    @property
+    def status_name(self):
+        """The status as a `Status` (prints "ok", ...); for a batch, an array of names."""
+        status = np.asarray(self.status)
+        if status.ndim == 0:
+            return Status(int(status))
+        return np.array(STATUSES)[status]
 
 
 def diverged(loop: ClosedLoop, state: ClosedLoopState, integrator: Integrator):
@@ -171,4 +202,4 @@ def save_times(t1: float, save_dt: float, t0: float = 0.0) -> np.ndarray:
 
 
 def status_name(status) -> str:
-    return STATUSES[int(status)]
+    return str(Status(int(status)))

@@ -18,10 +18,7 @@ time, instead of writing the equations a second time:
    `jax.vmap` of a function that calls it uses the fast form, with a `custom_jvp`
    whose tangents come from the plain function (gradients keep the plain path).
 
-4. `simulate_batch`: a whole batch integrated as one batch-last state, every solver
-   step (stages, error norm, step-size rule, divergence test) unrolled the same way,
-   with per-rollout steps and lanes refilled from a queue. This is the fast path for
-   final-state batches; `jax.vmap(simulate)` stays the general one.
+The batch integrator built on it is `jaxadapt.engine`.
 
 Exact up to rounding order: 0 * x is dropped (so a non-finite x times a known zero
 gives 0, not NaN); everything else is the same arithmetic, summed in index order.
@@ -29,14 +26,14 @@ gives 0, not NaN); everything else is the same arithmetic, summed in index order
 **Supported primitives:** elementwise arithmetic and comparisons, `dot_general`,
 `reduce_sum/max/min`, broadcasts, reshapes, slices (static), transposes, `rev`,
 `concatenate`, `stack`, `split`, `iota`, `optimization_barrier` (a fusion boundary:
-the rows are materialised), and nested `jit` / `custom_jvp_call` /
-`custom_vjp_call` / `checkpoint` (evaluated through their bodies). Anything else
+the rows are materialised), `scan` (unrolled: `jnp.polyval` uses it), and nested
+`jit` / `custom_jvp_call` / `custom_vjp_call` / `checkpoint` (evaluated through
+their bodies). Anything else
 (control flow, gathers) raises `NotImplementedError` naming the primitive: use the
 plain vmapped function there.
 """
 
 from collections.abc import Callable, Sequence
-from typing import Any
 
 import equinox as eqx
 import jax
@@ -45,10 +42,8 @@ import numpy as np
 from jax import lax
 from jax.extend import core as jcore
 
-from ._types import Array, Float, Int
-
 ELEMENTWISE = frozenset(
-    """add sub mul div neg max min pow integer_pow sqrt rsqrt cbrt exp exp2 log log1p expm1
+    """add add_any sub mul div neg max min pow integer_pow sqrt rsqrt cbrt exp exp2 log log1p expm1
     sin cos tan asin acos atan atan2 sinh cosh tanh asinh acosh atanh logistic abs sign floor
     ceil round nextafter rem square erf erfc erf_inv lgamma digamma is_finite eq ne ge gt le lt
     and or not xor select_n clamp convert_element_type copy copy_p reduce_precision""".split()
@@ -56,7 +51,7 @@ ELEMENTWISE = frozenset(
 #: elementwise primitives folded with numpy when every operand is a known constant
 #: (exact IEEE operations, so folding gives the same bits as XLA would)
 _NUMPY_FOLD = {
-    "add": np.add, "sub": np.subtract, "mul": np.multiply, "div": np.divide, "neg": np.negative,
+    "add": np.add, "add_any": np.add, "sub": np.subtract, "mul": np.multiply, "div": np.divide, "neg": np.negative,
     "max": np.maximum, "min": np.minimum, "sqrt": np.sqrt, "abs": np.abs, "eq": np.equal,
     "ne": np.not_equal, "ge": np.greater_equal, "gt": np.greater, "le": np.less_equal, "lt": np.less,
     "and": np.logical_and, "or": np.logical_or, "not": np.logical_not,
@@ -112,6 +107,8 @@ def _apply(prim, params, vals, in_dtypes, out_dtype):
         with jax.ensure_compile_time_eval():
             out = prim.bind(*[jnp.asarray(v, d) for v, d in zip(vals, in_dtypes)], **params)
         return _const(np.asarray(out), out_dtype)
+    if name == "add_any":
+        name = "add"
     if name in ("mul", "add", "sub", "div") and np.dtype(out_dtype).kind == "f":
         a, b = vals
         if name == "mul":
@@ -208,7 +205,7 @@ def _dot_general(lhs, rhs, params, dtype):
     L = lhs.transpose([*lb, *lf, *lc]).reshape(B, F1, k)
     R = rhs.transpose([*rb, *rf, *rc]).reshape(B, F2, k)
     out = _obj((B, F1, F2))
-    mul = lambda a, b: _apply(lax.mul_p, {}, (a, b), (dtype, dtype), dtype)  # noqa: E731
+    mul = lambda a, b: _apply(lax.mul_p, {"out_dtype": None}, (a, b), (dtype, dtype), dtype)  # noqa: E731
     for b in range(B):
         for i in range(F1):
             for j in range(F2):
@@ -287,6 +284,36 @@ def _barrier(ins):
     return outs
 
 
+def _pad(x, value, config):
+    """`lax.pad` (the transpose of a slice): low, high (either may be negative) and
+    interior padding per axis."""
+    shape = [lo + hi + d + max(d - 1, 0) * inner for d, (lo, hi, inner) in zip(x.shape, config)]
+    out = _obj(shape)
+    out.fill(value)
+    for idx in np.ndindex(x.shape):
+        pos = tuple(lo + i * (inner + 1) for i, (lo, _, inner) in zip(idx, config))
+        if all(0 <= q < d for q, d in zip(pos, shape)):
+            out[pos] = x[idx]
+    return out
+
+
+def _scan(p, ins):
+    """`lax.scan`, unrolled: its body evaluated once per iteration."""
+    body, nc, nk = p["jaxpr"], p["num_consts"], p["num_carry"]
+    consts, carry, xs = ins[:nc], list(ins[nc : nc + nk]), ins[nc + nk :]
+    inner = [to_rows(c, False) for c in body.consts]
+    ys = []
+    order = range(p["length"] - 1, -1, -1) if p["reverse"] else range(p["length"])
+    for i in order:
+        outs = evaluate(body.jaxpr, inner, [*consts, *carry, *[x[i] for x in xs]])
+        carry, y = outs[:nk], outs[nk:]
+        ys.append(y)
+    if p["reverse"]:
+        ys.reverse()
+    stacked = [np.stack([y[k] for y in ys]) for k in range(len(ys[0]))] if ys and ys[0] else []
+    return [*carry, *stacked]
+
+
 def _rule(eqn, ins):
     """Outputs (a list of object arrays) of one equation."""
     name, p = eqn.primitive.name, eqn.params
@@ -331,12 +358,18 @@ def _rule(eqn, ins):
         return [np.concatenate(ins, axis=p["dimension"])]
     if name == "stack":
         return [np.stack(ins, axis=p["axis"])]
+    if name == "unstack":
+        return [np.squeeze(np.take(x, [i], axis=p["axis"]), axis=p["axis"]) for i in range(x.shape[p["axis"]])]
     if name == "split":
         return list(np.split(x, np.cumsum(p["sizes"])[:-1], axis=p["axis"]))
     if name == "iota":
         shape, dim = p["shape"], p["dimension"]
         values = np.arange(shape[dim], dtype=p["dtype"]).reshape([-1 if d == dim else 1 for d in range(len(shape))])
         return [to_rows(np.broadcast_to(values, shape), False)]
+    if name == "scan":
+        return _scan(p, ins)
+    if name == "pad":
+        return [_pad(x, ins[1][()], p["padding_config"])]
     if name == "reduce_sum":
         return [_reduce(x, tuple(p["axes"]), _sum, dtype)]
     if name in _REDUCTIONS:
@@ -395,6 +428,60 @@ def batch_last(fn: Callable, in_batched, n: int) -> Callable:
     return batched_fn
 
 
+def _is_float(x) -> bool:
+    return jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+
+
+def batch_last_vjp(fn: Callable, in_batched, n: int) -> Callable:
+    """`batch_last(fn, in_batched, n)` whose reverse mode is the unrolled batch-last form
+    of `fn`'s own per-rollout VJP, so that both directions run as arithmetic on rows.
+
+    (`jax.grad` straight through `batch_last` would transpose the unrolled graph as
+    XLA sees it, which compiles for many minutes.) The cotangent of an unbatched input
+    is the sum over the batch of its per-rollout cotangents; integer and boolean
+    inputs get none."""
+    forward = batch_last(fn, in_batched, n)
+
+    @jax.custom_vjp
+    def f(*args):
+        return forward(*args)
+
+    def fwd(*args):
+        return forward(*args), args
+
+    def bwd(args, ct):
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        flags = jax.tree_util.tree_leaves(jax.tree_util.tree_broadcast(tuple(in_batched), args))
+        diff = [_is_float(x) for x in leaves]
+        ct_leaves, ct_def = jax.tree_util.tree_flatten(ct)
+        ct_float = [_is_float(c) and c.dtype != jax.dtypes.float0 for c in ct_leaves]
+
+        def pullback(xs, cts):
+            def g(*d):
+                it = iter(d)
+                return fn(*jax.tree_util.tree_unflatten(treedef, [next(it) if df else x for x, df in zip(xs, diff)]))
+
+            out, vjp = jax.vjp(g, *[x for x, df in zip(xs, diff) if df])
+            it = iter(cts)
+            full = [next(it) if cf else np.zeros(jnp.shape(o), jax.dtypes.float0)
+                    for o, cf in zip(jax.tree_util.tree_leaves(out), ct_float)]  # fmt: skip
+            return vjp(jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out), full))
+
+        back = batch_last(pullback, (flags, True), n)
+        grads = iter(back(leaves, [c for c, cf in zip(ct_leaves, ct_float) if cf]))
+        out = []
+        for x, b, df in zip(leaves, flags, diff):
+            if not df:
+                out.append(None)
+                continue
+            g = next(grads)
+            out.append(g if b else jnp.sum(g, axis=-1))
+        return (*jax.tree_util.tree_unflatten(treedef, out),)
+
+    f.defvjp(fwd, bwd)
+    return f
+
+
 def unrolled_vmap(fn: Callable) -> Callable:
     """`fn` (a function of arrays) with the unrolled batch-last form as its vmap rule.
 
@@ -441,7 +528,7 @@ def _leaf_key(x):
     return x
 
 
-def _is_concrete(x) -> bool:
+def is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
@@ -458,13 +545,13 @@ class Unrolled(eqx.Module):
     constants: _Constants = eqx.field(static=True)
 
     def __init__(self, fn: Callable):
-        dynamic, constants = eqx.partition(fn, lambda x: not _is_concrete(x))
+        dynamic, constants = eqx.partition(fn, lambda x: not is_concrete(x))
         self.dynamic = dynamic
         self.constants = _Constants(constants)
 
     def __call__(self, *args):
         leaves, treedef = jax.tree_util.tree_flatten((self.dynamic, args))
-        dynamic = [not _is_concrete(x) for x in leaves]
+        dynamic = [not is_concrete(x) for x in leaves]
         constants = self.constants.tree
 
         def per_rollout(*dyn):
@@ -473,221 +560,3 @@ class Unrolled(eqx.Module):
             return eqx.combine(fn, constants)(*a)
 
         return unrolled_vmap(per_rollout)(*[x for x, d in zip(leaves, dynamic) if d])
-
-
-# ---------------------------------------------------------------- a batch-last integrator
-
-
-#: iterations between refills of finished lanes in `simulate_batch`
-REFILL = 8
-
-
-class BatchRollout(eqx.Module):
-    """Final states of a batch (leading batch axis), as `simulate`'s `final`,
-    `t_final`, `status` and `num_steps` (attempted steps)."""
-
-    final: Any
-    t_final: Float[Array, " N"]
-    status: Int[Array, " N"]
-    num_steps: Int[Array, " N"]
-
-
-def _rms(tree):
-    leaves = jax.tree_util.tree_leaves(tree)
-    size = sum(x.size for x in leaves)
-    return jnp.sqrt(sum(jnp.sum(x**2) for x in leaves) / size)
-
-
-def _combine(y, h, coeffs, ks):
-    """y + h sum_j coeffs_j k_j over pytrees, skipping zero coefficients."""
-    terms = [(float(a), k) for a, k in zip(coeffs, ks) if float(a) != 0.0]
-    if not terms:
-        return y
-    return jax.tree_util.tree_map(lambda y_, *k_: y_ + h * sum(a * kk for (a, _), kk in zip(terms, k_)), y, *[k for _, k in terms])
-
-
-def _rk_step(f, tableau, t, h, y, k1):
-    """One explicit Runge-Kutta step of the tableau (diffrax's own Butcher tableaux)."""
-    # fusion boundaries around every stage (its input and its output): without them
-    # XLA inlines each stage's arithmetic into every consumer and splits the rest
-    # into hundreds of small loops
-    barrier = lax.optimization_barrier
-    ks = [k1]
-    for a, c in zip(tableau.a_lower, tableau.c):
-        ks.append(barrier(f(t + float(c) * h, barrier(_combine(y, h, a, ks)))))
-    y1 = _combine(y, h, tableau.b_sol, ks)
-    err = _combine(jax.tree_util.tree_map(jnp.zeros_like, y), h, tableau.b_error, ks)
-    return y1, err, ks[-1]
-
-
-def simulate_batch(loop, state0, t1: float, integrator=None, *, t0: float = 0.0, loop_axes=0, lanes: int | None = None):
-    """Integrate a batch of closed loops from t0 to t1 in the unrolled batch-last layout.
-
-    Up to `lanes` rollouts are integrated at once, as one state of shape `(..., lanes)`
-    per leaf; every step of the solver (the stages of `loop.vector_field`, the error
-    norm, the step-size update, the divergence test) is unrolled into arithmetic on
-    `(lanes,)` rows. Steps are per rollout: each has its own t and h and stops on its
-    own, and a lane whose rollout has finished takes the next waiting rollout, so a
-    slow rollout does not hold up the others (no slowest-member penalty) and a
-    rollout's result does not depend on the batch it is in.
-
-    The solver tableaux (`jaxadapt.simulate.SOLVERS`), the step-size rule (diffrax's
-    `PIDController` defaults: I-control, safety 0.9, factors 0.2-10, RMS norm), the
-    initial step (Hairer's rule, as diffrax) and the divergence test
-    (`jaxadapt.simulate.diverged`) are those of `simulate`, so the results agree with
-    `jax.vmap(simulate)` to the integrator's tolerance (fixed steps: to rounding).
-
-    **Arguments:**
-    - `loop`, `state0`: a batch, as `jax.vmap(simulate)` would take them (leading
-      batch axis); `loop_axes` (0 or None per leaf, a prefix of `loop`) says which
-      loop leaves are batched. Unbatched leaves that are concrete (built outside
-      `jit`) become known constants of the unrolled step: their zeros are skipped.
-    - `t1`, `t0`: the interval (static floats); `integrator`: a `jaxadapt.Integrator`.
-    - `lanes`: how many rollouts run at once (default all); a few hundred to a
-      thousand keeps a step's working set in the cache.
-
-    **Returns:** a `BatchRollout` (leading batch axis).
-    """
-    from .simulate import DIVERGED, MAX_STEPS, OK, SOLVERS, Integrator, diverged
-
-    integrator = Integrator() if integrator is None else integrator
-    leaves0 = jax.tree_util.tree_leaves(state0)
-    n = leaves0[0].shape[0]
-    L = n if lanes is None else min(int(lanes), n)
-    is_none = lambda x: x is None  # noqa: E731
-    loop_leaves, loop_def = jax.tree_util.tree_flatten(loop)
-    if loop_axes is None:
-        batched = [False] * len(loop_leaves)
-    else:
-        axes = jax.tree_util.tree_broadcast(loop_axes, loop, is_leaf=is_none)
-        batched = [a is not None for a in jax.tree_util.tree_leaves(axes, is_leaf=is_none)]
-    concrete = [not b and _is_concrete(x) for x, b in zip(loop_leaves, batched)]
-    shared = [x for x, b, c in zip(loop_leaves, batched, concrete) if not b and not c]
-    per_rollout = [jnp.moveaxis(x, 0, -1) for x, b in zip(loop_leaves, batched) if b]
-
-    def rebuild(shared_, per_):
-        s_, p_ = iter(shared_), iter(per_)
-        return jax.tree_util.tree_unflatten(
-            loop_def, [next(p_) if b else (x if c else next(s_)) for x, b, c in zip(loop_leaves, batched, concrete)]
-        )
-
-    solver = SOLVERS[integrator.solver]
-    tableau = solver.tableau
-    order = solver().order(None)
-    dtype = leaves0[0].dtype
-    fsal = bool(tableau.fsal)
-    rtol, atol = integrator.rtol, integrator.atol
-    fixed = integrator.dt is not None
-
-    def field(loop_, t, y):
-        return loop_.vector_field(t, y, None)
-
-    # ---- per-rollout pieces, unrolled below
-    def first(shared_, per_, y):
-        """f(t0, y0) and diffrax's initial step (Hairer's rule) for adaptive runs."""
-        loop_ = rebuild(shared_, per_)
-        f0 = field(loop_, t0, y)
-        fallen = diverged(loop_, y, integrator)  # as diffrax's event: tested at t0 too
-        if fixed:
-            return f0, jnp.asarray(integrator.dt, dtype), fallen
-        scale = jax.tree_util.tree_map(lambda x: atol + jnp.abs(x) * rtol, y)
-        div = lambda a: jax.tree_util.tree_map(jnp.divide, a, scale)  # noqa: E731
-        d0, d1 = _rms(div(y)), _rms(div(f0))
-        small = (d0 < 1e-5) | (d1 < 1e-5)
-        h0 = jnp.where(small, 1e-6, 0.01 * (d0 / jnp.where(small, 1.0, d1)))
-        f1 = field(loop_, t0 + h0, _combine(y, h0, [1.0], [f0]))
-        d2 = _rms(div(jax.tree_util.tree_map(jnp.subtract, f1, f0))) / h0
-        max_d = jnp.maximum(d1, d2)
-        h1 = jnp.where(max_d <= 1e-15, jnp.maximum(1e-6, h0 * 1e-3), (0.01 / max_d) ** (1 / order))
-        return f0, jnp.minimum(100 * h0, h1), fallen
-
-    def attempt(shared_, per_, tprev, tnext, y, k1, running):
-        """One step attempt; members not `running` keep their values."""
-        loop_ = rebuild(shared_, per_)
-        h = tnext - tprev
-        if not fsal:
-            k1 = lax.optimization_barrier(field(loop_, tprev, y))
-        y1, err, k_last = _rk_step(lambda t, x: field(loop_, t, x), tableau, tprev, h, y, k1)
-        if fixed:
-            keep = running
-            dt_next = h
-        else:
-            nan = jnp.any(jnp.stack([jnp.any(jnp.isnan(x)) for x in jax.tree_util.tree_leaves(y1)]))
-            y1c = jax.tree_util.tree_map(lambda a, b: jnp.where(nan, a, b), y, y1)
-            scaled = _rms(jax.tree_util.tree_map(
-                lambda e, a, b: e / (atol + jnp.maximum(jnp.abs(a), jnp.abs(b)) * rtol), err, y, y1c))
-            keep = (scaled < 1) & running
-            factor = jnp.clip(0.9 * (1 / scaled) ** (1 / order), jnp.where(keep, 1.0, 0.2), jnp.where(keep, 10.0, 0.9))
-            dt_next = h * factor
-        stop = keep & diverged(loop_, y1, integrator)
-        sel = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(keep, u, v), a, b)  # noqa: E731
-        return sel(y1, y), (sel(k_last, k1) if fsal else k1), keep, stop, dt_next
-
-    n_shared = [False] * len(shared)
-    n_per = [True] * len(per_rollout)
-    first_bl = batch_last(first, (n_shared, n_per, True), n)
-    attempt_bl = batch_last(attempt, (n_shared, n_per, True, True, True, True, True), L)
-
-    y_all = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), state0)
-    k1_all, h0_all, fallen_all = first_bl(shared, per_rollout, y_all)
-    status_all = jnp.where(fallen_all, DIVERGED, -1).astype(jnp.int32)
-    t1_floor = np.asarray(t1, dtype)
-    for _ in range(100):
-        t1_floor = np.nextafter(t1_floor, -np.inf)
-    t1_floor = float(t1_floor)
-    num = int(np.ceil((t1 - t0) / np.nextafter(np.asarray(integrator.dt, dtype), np.inf))) if fixed else 0
-    tnext_all = jnp.minimum(t0 + h0_all, t1)
-    sources = (per_rollout, y_all, k1_all, tnext_all, status_all)
-
-    def take(idx):
-        return jax.tree_util.tree_map(lambda x: x[..., idx], sources)
-
-    def put(buffers, idx, values):
-        return jax.tree_util.tree_map(lambda b, v: b.at[..., idx].set(v, mode="drop"), buffers, values)
-
-    lane_per, lane_y, lane_k1, lane_tnext, lane_status = take(jnp.arange(L))
-    zeros_i = jnp.zeros((L,), jnp.int32)
-    outputs = (y_all, jnp.zeros((n,), dtype), jnp.zeros((n,), jnp.int32), jnp.zeros((n,), jnp.int32))
-    carry = (jnp.asarray(0), jnp.arange(L), jnp.full((L,), t0, dtype), lane_tnext, lane_y, lane_k1, lane_per, lane_status, zeros_i,
-             jnp.asarray(L), outputs)  # fmt: skip
-
-    def cond(c):
-        return jnp.any(c[1] >= 0)
-
-    def body(c):
-        it, idx, tprev, tnext, y, k1, per_, status, steps, next_src, outputs = c
-        running = status < 0
-        y, k1, keep, stop, dt_next = attempt_bl(shared, per_, tprev, tnext, y, k1, running)
-        steps = steps + running
-        if fixed:
-            new_tprev = tnext
-            new_tnext = t0 + (t1 - t0) * ((steps + 1).astype(dtype) / num)
-            new_tnext = jnp.where(new_tnext > t1_floor, t1, new_tnext)
-        else:
-            new_tprev = jnp.minimum(jnp.where(keep, tnext, tprev), t1)
-            new_tnext = new_tprev + dt_next
-            new_tnext = jnp.where(new_tnext > t1_floor, jnp.where(keep, t1, new_tprev + 0.5 * (t1 - new_tprev)), new_tnext)
-        tprev = jnp.where(running, new_tprev, tprev)
-        tnext = jnp.where(running, new_tnext, tnext)
-        status = jnp.where(stop, DIVERGED, jnp.where(running & (tprev >= t1), OK, status))
-        status = jnp.where((status < 0) & (steps >= integrator.max_steps), MAX_STEPS, status)
-        done = (status >= 0) & (idx >= 0)
-
-        def refill(args):
-            idx, tprev, tnext, y, k1, per_, status, steps, next_src, outputs = args
-            outputs = put(outputs, jnp.where(done, idx, n), (y, tprev, status, steps))
-            new = next_src + jnp.cumsum(done) - 1
-            fresh = done & (new < n)
-            src_per, src_y, src_k1, src_tnext, src_status = take(jnp.where(fresh, new, 0))
-            pick = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(fresh, u, v), a, b)  # noqa: E731
-            return (jnp.where(done, jnp.where(fresh, new, -1), idx), jnp.where(fresh, t0, tprev),
-                    jnp.where(fresh, src_tnext, tnext), pick(src_y, y), pick(src_k1, k1), pick(src_per, per_),
-                    jnp.where(fresh, src_status, status), jnp.where(fresh, 0, steps), next_src + jnp.sum(done), outputs)  # fmt: skip
-
-        args = (idx, tprev, tnext, y, k1, per_, status, steps, next_src, outputs)
-        # refill every REFILL-th iteration: a finished lane idles a few attempts at most
-        return it + 1, *lax.cond((it % REFILL == 0) & jnp.any(done), refill, lambda a: a, args)
-
-    outputs = lax.while_loop(cond, body, carry)[-1]
-    y_out, t_out, status_out, steps_out = outputs
-    return BatchRollout(jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), y_out), t_out, status_out, steps_out)

@@ -1,6 +1,7 @@
 """Batch sweeps (issue 3): determinism over chunk sizes, devices and crashes;
 failures as data; agreement with single runs; sweep-file validation."""
 
+import hashlib
 import json
 import math
 import os
@@ -304,3 +305,61 @@ def test_grid_sweep_summary_and_plots(tmp_path):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with np.load(tmp_path / "out" / "trajectories" / "nominal.adaptive.npz") as f:
         assert f["y"].shape == (2, len(f["t"]), 2) and np.array_equal(f["index"], [0, 1])
+
+
+def _damage(path: Path, how: str):
+    data = bytearray(path.read_bytes())
+    if how == "truncated":
+        path.write_bytes(bytes(data[: len(data) // 2]))
+    elif how == "zeroed":
+        path.write_bytes(bytes(len(data)))
+    elif how == "bit-flipped":
+        data[len(data) // 2] ^= 0x10
+        path.write_bytes(bytes(data))
+    else:  # "swapped": a good chunk of other samples under this name
+        path.write_bytes(path.with_name(path.name.replace("00000", "00001")).read_bytes())
+
+
+def test_resume_recomputes_missing_and_damaged_chunks(tmp_path, capsys):
+    """Truncated, zeroed, bit-flipped, swapped and deleted chunks: --resume names
+    each one on stderr, recomputes it, and the table is the uninterrupted one."""
+    spec = load_spec(write_sweep(tmp_path, 4))  # 3 chunks per controller
+    out = tmp_path / "out"
+    run_sweep(spec, out, progress=False, plots=False)
+    uninterrupted = (out / "rollouts.csv").read_text()
+    manifest = json.loads((out / "manifest.json").read_text())
+    chunks = sorted((out / "chunks").glob("*.npz"))
+    assert len(chunks) == 6 and set(manifest["sha256"]) == {f"chunks/{p.name}" for p in chunks}
+    for p in chunks:
+        assert manifest["sha256"][f"chunks/{p.name}"] == hashlib.sha256(p.read_bytes()).hexdigest()
+    damaged = {
+        "default.adaptive.00000.npz": "truncated", "default.adaptive.00001.npz": "zeroed",
+        "default.adaptive.00002.npz": "bit-flipped", "default.frozen.00000.npz": "swapped",
+    }
+    for name, how in damaged.items():
+        _damage(out / "chunks" / name, how)
+    (out / "chunks" / "default.frozen.00002.npz").unlink()
+    (out / "rollouts.csv").unlink()
+    capsys.readouterr()
+    run_sweep(spec, out, resume=True, progress=False, plots=False)
+    err = capsys.readouterr().err
+    for name in damaged:
+        assert f"{name}: " in err and "recomputing it" in err, err
+    assert "default.frozen.00001.npz" not in err  # the good chunk is kept
+    assert "1 of 6 chunks verified, recomputing 1 missing (default.frozen.00002.npz) and 4 damaged" in err
+    assert (out / "rollouts.csv").read_text() == uninterrupted
+
+
+def test_unrecorded_chunk_is_not_trusted(reference, tmp_path, capsys):
+    """A chunk the manifest does not know (copied in, or a sweep run without a
+    manifest) is recomputed, not used."""
+    path = write_sweep(tmp_path, 64)
+    out = tmp_path / "out"
+    run_sweep(load_spec(path), out, progress=False, plots=False)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["sha256"].pop("chunks/default.frozen.00000.npz")
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    capsys.readouterr()
+    run_sweep(load_spec(path), out, resume=True, progress=False, plots=False)
+    assert "default.frozen.00000.npz: not recorded in the manifest; recomputing it" in capsys.readouterr().err
+    assert (out / "rollouts.csv").read_text() == reference

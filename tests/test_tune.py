@@ -19,9 +19,20 @@ from jaxadapt.design import certificate_margin, place_observer_poles, spr_pair
 from jaxadapt.scenario import ScenarioError, load
 from jaxadapt.tune import cli
 from jaxadapt.tune.config import from_dict, load_problem
-from jaxadapt.tune.objective import make_batch, margin_fn
+from jaxadapt.tune.objective import make_batch
 from jaxadapt.tune.params import LEAVES, inverse_positive
-from jaxadapt.tune.train import apply_update, loss_and_grad, train
+from jaxadapt.tune.train import (
+    CHECKPOINT,
+    PREVIOUS,
+    CheckpointError,
+    _Damaged,
+    _load_latest,
+    _read_checkpoint,
+    _save_checkpoint,
+    apply_update,
+    loss_and_grad,
+    train,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ROOT / "jaxadapt" / "scenarios" / "fig5.toml"
@@ -46,9 +57,7 @@ t1 = 1.5
 save_dt = 0.05
 certificate_weight = 0.01
 [integrator]
-rtol = 1e-10
-atol = 1e-12
-max_steps = 3000
+batching = "vmap"   # the plain layout compiles in seconds; test_engine.py checks the unrolled VJP
 [optimizer]
 iterations = 3
 learning_rate = 0.01
@@ -79,7 +88,7 @@ def problem(tune_file):
 
 def _evaluate(problem, tunable, batch, objective=None):
     params, static = eqx.partition(tunable, problem.spec)
-    loss, parts, grads = loss_and_grad(params, static, batch, jnp.asarray(problem.ts), problem.integrator,
+    loss, parts, grads = loss_and_grad(params, static, batch, tuple(problem.ts.tolist()), problem.integrator,
                                        objective or problem.objective)
     return float(loss), jax.device_get(parts), grads
 
@@ -138,9 +147,10 @@ def test_pole_placement_is_traceable(problem):
     np.testing.assert_allclose(np.sort(np.linalg.eigvals(A + G0 @ C).real), np.sort(poles), atol=1e-5)
 
 
-def test_margin_matches_the_core_certificate(problem):
-    t = _off_default(problem)
-    d = t.design()
+def test_certificate_margin_matches_its_literal_form(problem):
+    """The closed-form margin (engine, objective, metrics) equals (35) written with
+    an SVD spectral norm, at an off-default design with the sigma term active."""
+    d = _off_default(problem).design()
     from jaxadapt.setup import make_loop
 
     loop = make_loop(problem.base.plant, d)
@@ -151,8 +161,14 @@ def test_margin_matches_the_core_certificate(problem):
     state = state._replace(Y=jax.random.normal(k[0], state.Y.shape),
                            B_hat=state.B_hat * (1 + 0.1 * jax.random.normal(k[1], state.B_hat.shape)))
     P = spr_pair(d.A_m, d.C, d.Q)[0]
-    expected = certificate_margin(P, d.mu, d.C, d.sigma0, filters.matrices(state.Y), state.B_hat, state.K)
-    np.testing.assert_allclose(margin_fn(d, filters)(state), expected, rtol=1e-10)
+    Yi, B, K, C = filters.matrices(state.Y), state.B_hat, state.K, d.C
+    YB = jnp.concatenate([Yi[i] @ B for i in range(Yi.shape[0])], axis=1)
+    YBk = sum(Yi[i] @ B @ K[:, i] for i in range(Yi.shape[0]))
+    literal = (d.mu * jnp.min(jnp.linalg.eigvalsh(P)) - jnp.linalg.norm(P @ YB @ YB.T @ C.T @ C, ord=2)
+               - d.sigma0 * jnp.linalg.norm(P @ YBk) * jnp.linalg.norm(C, ord=2))  # fmt: skip
+    ours = certificate_margin(P, d.mu, C, d.sigma0, Yi, B, K)
+    np.testing.assert_allclose(ours, literal, rtol=1e-10)
+    assert float(literal) < 0  # a margin that is violated, so both norms matter
 
 
 # ---------------------------------------------------------------- gradients
@@ -234,7 +250,10 @@ class _Killed(Exception):
     pass
 
 
-def test_resume_continues_from_the_last_checkpoint(problem, trained, tmp_path):
+@pytest.mark.parametrize("damage", ["intact", "truncated"])
+def test_resume_continues_from_the_last_checkpoint(problem, trained, tmp_path, damage, capsys):
+    """Killed after two iterations; a truncated latest checkpoint falls back to the
+    previous one. Either way the resumed run ends where an uninterrupted one does."""
     result, _, _ = trained
 
     def kill(it, row):
@@ -243,9 +262,18 @@ def test_resume_continues_from_the_last_checkpoint(problem, trained, tmp_path):
 
     with pytest.raises(_Killed):
         train(problem, tmp_path, progress=False, callback=kill)
+    with pytest.raises(CheckpointError, match="--resume"):
+        train(problem, tmp_path, progress=False)  # not asked to resume: refused, nothing trained over
+    if damage == "truncated":
+        blob = (tmp_path / "checkpoint.npz").read_bytes()
+        (tmp_path / "checkpoint.npz").write_bytes(blob[: len(blob) // 3])
     seen = []
     resumed = train(problem, tmp_path, resume=True, progress=False, callback=lambda it, row: seen.append(it))
-    assert resumed.resumed_from == 2 and seen == [2]
+    start = 2 if damage == "intact" else 1
+    assert resumed.resumed_from == start and seen == list(range(start, 3))
+    if damage == "truncated":
+        err = capsys.readouterr().err
+        assert "checkpoint.npz: damaged" in err and "resuming from the previous checkpoint" in err
     a = jax.tree_util.tree_leaves(eqx.filter(resumed.tunable, problem.spec))
     b = jax.tree_util.tree_leaves(eqx.filter(result.tunable, problem.spec))
     for x, y in zip(a, b):
@@ -296,3 +324,31 @@ def test_shipped_tune_file_loads():
     p = load_problem(ROOT / "sweeps" / "tune.toml")
     assert p.config["validate"]["size"] > p.config["batch"]["size"]
     assert p.config["validate"]["seed"] != p.config["batch"]["seed"]
+
+
+@pytest.mark.parametrize("damage", ["zeroed", "bit-flipped", "truncated", "emptied"])
+def test_damaged_checkpoint_is_detected(problem, tmp_path, damage, capsys):
+    """Every kind of damage is caught (by the zip format or the checkpoint's own
+    sha256); with both checkpoints damaged, a resume starts over instead of crashing."""
+    params, _ = eqx.partition(problem.tunable, problem.spec)
+    opt_state = jax.tree_util.tree_map(jnp.zeros_like, params)
+    for it in (1, 2):
+        _save_checkpoint(tmp_path, problem, it, params, opt_state, [{"iteration": it, "loss": 1.0}])
+    assert int(_read_checkpoint(tmp_path / PREVIOUS)["iteration"]) == 1
+    for name in (CHECKPOINT, PREVIOUS):
+        path = tmp_path / name
+        blob = bytearray(path.read_bytes())
+        if damage == "zeroed":
+            blob = bytearray(len(blob))
+        elif damage == "bit-flipped":
+            blob[len(blob) // 2] ^= 0x01
+        elif damage == "truncated":
+            blob = blob[:-20]
+        else:
+            blob = bytearray()
+        path.write_bytes(bytes(blob))
+        with pytest.raises(_Damaged):
+            _read_checkpoint(path)
+    assert _load_latest(tmp_path, problem, params, opt_state) is None
+    err = capsys.readouterr().err
+    assert err.count(": damaged, ") == 2 and "no usable checkpoint left; starting from iteration 0" in err

@@ -1,8 +1,7 @@
-"""Bad input gets an error naming the field; a blow-up is a status, not an exception."""
+"""Bad input gets an error naming the field; a blow-up is a status, not an exception.
+(The command line's handling of bad input is tests/test_cli_errors.py.)"""
 
 import dataclasses
-import subprocess
-import sys
 
 import jax.numpy as jnp
 import numpy as np
@@ -67,21 +66,6 @@ def test_linear_plant_scenario():
         "simulation": {"t1": 2.0},
     })
     assert sc.design.A.shape == (2, 2) and sc.initial.K.shape == (1, 2)
-
-
-def test_cli_reports_bad_file_without_traceback(tmp_path):
-    bad = tmp_path / "bad.toml"
-    bad.write_text("[controller]\nK0 = -1.0\n")
-    p = subprocess.run([sys.executable, "-m", "jaxadapt.cli", "simulate", str(bad), "--out", str(tmp_path / "r.npz")],
-                       capture_output=True, text=True)
-    assert p.returncode == 2
-    assert "[controller] K0" in p.stderr and "Traceback" not in p.stderr
-    p = subprocess.run([sys.executable, "-m", "jaxadapt.cli", "simulate", str(tmp_path / "missing.toml"), "--out", "x.npz"],
-                       capture_output=True, text=True)
-    assert p.returncode == 2 and "no such file" in p.stderr and "Traceback" not in p.stderr
-    bad.write_text("[controller\nK0 = 1")
-    p = subprocess.run([sys.executable, "-m", "jaxadapt.cli", "simulate", str(bad), "--out", "x.npz"], capture_output=True, text=True)
-    assert p.returncode == 2 and "not valid TOML" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_blow_up_is_reported_as_diverged_with_finite_data():

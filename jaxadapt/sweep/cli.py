@@ -1,5 +1,6 @@
 """`jaxadapt sweep FILE --out DIR [--resume] [--devices N]` (argument handling only)."""
 
+import sys
 from pathlib import Path
 
 
@@ -8,14 +9,21 @@ def main(args) -> int:
     (failed rollouts are results, not errors), 2 on an invalid file or folder."""
     import jax
 
+    from ..files import check_dir
     from .report import headline
     from .runner import run_sweep
-    from .spec import load_spec
+    from .spec import check_sweep_memory, load_spec
+    from .store import OUTPUT_DIRS, OUTPUT_FILES
 
     spec = load_spec(args.file)
+    check_dir(args.out, "--out", files=OUTPUT_FILES, dirs=OUTPUT_DIRS)
     devices = jax.devices()
     if getattr(args, "devices", None):
         devices = devices[: args.devices]
+    check_sweep_memory(spec, len(devices))
+    for case in spec.cases:
+        for w in case.scenario.warnings:
+            print(f"jaxadapt: warning: case {case.name}: {w}", file=sys.stderr)
     print(
         f"sweep {spec.name}: {spec.total} rollouts ({len(spec.cases)} case(s) x {len(spec.controllers)} "
         f"controller(s)), chunks of {spec.chunk}, {spec.lanes} lanes x {len(devices)} device(s) "

@@ -17,7 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ..run import atomic_write  # noqa: E402
+from ..files import atomic_write  # noqa: E402
 from .report import wilson  # noqa: E402
 from .spec import SweepSpec  # noqa: E402
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..run import atomic_write
+from ..files import atomic_write
 from .spec import SweepSpec
 
 #: the standard normal's 97.5 % quantile
@@ -97,6 +97,8 @@ def summarise(spec: SweepSpec, rows: dict) -> dict:
         "success": "status ok and max|q| < 0.01 rad from the settling time to the horizon",
         "groups": groups,
         "paired": paired,
+        # valid but questionable settings of each case's scenario (e.g. K0 <= ||k*||), also printed on stderr
+        "warnings": {case.name: list(case.scenario.warnings) for case in spec.cases if case.scenario.warnings},
     }
 
 

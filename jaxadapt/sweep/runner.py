@@ -1,30 +1,42 @@
-"""Running a sweep's rollouts: one jitted, vmapped program, sharded over devices.
+"""Running a sweep's rollouts: one jitted program, sharded over devices.
 
-Each rollout is reduced to its row of numbers inside the program
-(`simulate(..., saveat_fn=trace_fn(loop, design))` then `summarise_trace`), so
-no trajectory is ever stored. The program is always called on a block of
-`lanes` rollouts per device (`lanes x len(devices)` in all; a short block is
-padded with copies of its last sample and the padding dropped), and the sample
-axis is split over the devices with `jax.shard_map` on a one-axis `Mesh`
-(inputs placed with `NamedSharding`). Because XLA's CPU code for a batch
-depends on the batch's size, fixing the compiled per-device batch is what
-makes a sample's row bitwise the same for any chunk size and device count.
+Each rollout is reduced to its row of numbers inside the program, so no
+trajectory is ever stored. Two engines compute the same row:
+
+- `"unrolled"` (the default): `jaxadapt.engine.simulate_batch` with the
+  `SummaryReducer`, which folds every saved time into the row during the
+  integration. The design is a compile-time constant of the program (its zeros
+  are skipped), so each distinct design compiles once. A chunk's samples are
+  split evenly over the devices, each device's block padded to a fixed size
+  (padding costs nothing), and `lanes` rollouts per device run at once.
+- `"diffrax"`: `jax.vmap(simulate)` with `saveat_fn=trace_fn(loop, design)` and
+  `summarise_trace`, the reference path, called on blocks of `lanes` rollouts
+  per device (a short block padded with copies of its last sample).
+
+The sample axis is split over the devices with `jax.shard_map` on a one-axis
+`Mesh` (inputs placed with `NamedSharding`). Because XLA's CPU code for a batch
+depends on the batch's size, fixing the compiled per-device width (`lanes`) is
+what makes a sample's row bitwise the same for any chunk size and device count.
 """
 
 import functools
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ..design import arm_truth
-from ..metrics import summarise_trace, trace_fn
+from ..engine import finish_batch, plant_axes, simulate_batch
+from ..metrics import summarise_trace, summary_reducer, trace_fn
 from ..scenario import Scenario
 from ..setup import Design, Initial, initial_state, make_loop
 from ..simulate import Integrator, save_times, simulate
+from ..unroll import _Constants
 from .samplers import draw_batch
 from .spec import Case, SweepSpec, controller_design
 
@@ -71,7 +83,7 @@ def rollout_row(plant, initial: Initial, truth, design: Design, ts, integrator: 
     """One rollout reduced to its numbers (`summarise_trace`), never storing the trajectory."""
     loop = make_loop(plant, design)
     r = simulate(loop, initial_state(loop, initial), ts, integrator, saveat_fn=trace_fn(loop, design))
-    return summarise_trace(r.ts, r.states, r.valid, r.final, r.status, r.t_final, r.num_steps, truth)
+    return summarise_trace(r.ts, r.states, r.valid, r.final, r.status, r.t_final, r.num_steps, truth)._asdict()
 
 
 @functools.cache
@@ -89,11 +101,29 @@ def _program(integrator: Integrator, mesh: Mesh):
 
 
 @functools.cache
+def _engine_program(integrator: Integrator, mesh: Mesh, lanes: int, ts: tuple, constants: _Constants):
+    template, reducer = constants.tree
+    ts = np.asarray(ts)
+    axes = plant_axes(template)
+
+    def local(plants, initials, truth, count):
+        loop = eqx.tree_at(lambda lp: lp.plant, template, plants)
+        state0 = jax.vmap(lambda i: initial_state(template, i))(initials)
+        r = simulate_batch(loop, state0, float(ts[-1]), integrator, t0=float(ts[0]), loop_axes=axes, lanes=lanes,
+                           reducer=reducer, ts=ts, count=count[0])  # fmt: skip
+        return finish_batch(loop, r, reducer, ts, loop_axes=axes, truth=truth, lanes=lanes)._asdict()
+
+    batch = PartitionSpec(AXIS)
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=(batch,) * 4, out_specs=batch, check_vma=False)
+    return jax.jit(sharded)
+
+
+@functools.cache
 def _trajectory_program(integrator: Integrator):
     def one(plant, initial, design, ts):
         loop = make_loop(plant, design)
         r = simulate(loop, initial_state(loop, initial), ts, integrator, saveat_fn=trace_fn(loop, design))
-        return {**{k: r.states[k] for k in TRAJECTORY_KEYS}, "valid": r.valid, "status": r.status}
+        return {**{k: getattr(r.states, k) for k in TRAJECTORY_KEYS}, "valid": r.valid, "status": r.status}
 
     return jax.jit(jax.vmap(one, in_axes=(0, 0, None, None)))
 
@@ -114,6 +144,8 @@ class Runner:
         self.devices = list(jax.devices() if devices is None else devices)
         self.mesh = Mesh(np.array(self.devices), (AXIS,))
         self.block = spec.lanes * len(self.devices)
+        # the engine's per-device block: a chunk split evenly, in whole lanes
+        self.device_block = spec.lanes * math.ceil(math.ceil(spec.chunk / len(self.devices)) / spec.lanes)
         rep = NamedSharding(self.mesh, PartitionSpec())
         self._replicated = {}
         for case in spec.cases:
@@ -141,17 +173,19 @@ class Runner:
         pad = (-len(indices)) % self.block
         return np.concatenate([indices, np.repeat(indices[-1:], pad)]) if pad else indices
 
-    def _place(self, drawn: Drawn):
+    def _place(self, arrays):
         sharding = NamedSharding(self.mesh, PartitionSpec(AXIS))
 
         def put(x):
             x = np.asarray(x)
             return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
 
-        return jax.tree_util.tree_map(put, (drawn.plant, drawn.initial, drawn.truth))
+        return jax.tree_util.tree_map(put, arrays)
 
     def chunk(self, case: Case, controller: str, indices, on_block: Callable[[int], None] | None = None) -> dict:
         """Rows (dict of arrays, one entry per index) of samples `indices` of `case`."""
+        if self.spec.engine == "unrolled":
+            return self._engine_chunk(case, controller, indices, on_block)
         indices = np.asarray(indices)
         padded = self._padded(indices)
         drawn = self.draw(case, padded)
@@ -160,7 +194,7 @@ class Runner:
         blocks = []
         for start in range(0, len(padded), self.block):
             part = jax.tree_util.tree_map(lambda x: x[start : start + self.block], drawn)
-            blocks.append(program(*self._place(part), design, ts))  # dispatched, not waited on
+            blocks.append(program(*self._place((part.plant, part.initial, part.truth)), design, ts))  # dispatched, not waited on
         results = []
         for b, out in enumerate(blocks):
             results.append(_to_host(out))
@@ -169,6 +203,33 @@ class Runner:
         rows = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[: len(indices)], *results)
         values = jax.tree_util.tree_map(lambda x: x[: len(indices)], drawn.values)
         return {"index": indices, **values, **rows}
+
+    def _engine_chunk(self, case: Case, controller: str, indices, on_block) -> dict:
+        indices = np.asarray(indices)
+        drawn = self.draw(case, indices)
+        sc = case.scenario
+        design = controller_design(sc.design, controller)
+        ts = np.asarray(sc.ts)
+        template = make_loop(sc.plant, design)
+        reducer = summary_reducer(design, ts)
+        program = _engine_program(sc.integrator, self.mesh, self.spec.lanes, tuple(ts.tolist()),
+                                  _Constants((template, reducer)))  # fmt: skip
+        d, q = len(self.devices), self.device_block
+        rows = []
+        for start in range(0, len(indices), d * q):
+            part = np.arange(start, min(start + d * q, len(indices)))
+            pieces = np.array_split(part, d)  # even over the devices
+            counts = np.array([len(p) for p in pieces], np.int32)
+            take = np.concatenate([np.concatenate([p, np.repeat(p[-1:] if len(p) else part[-1:], q - len(p))])
+                                   for p in pieces])  # fmt: skip
+            block = jax.tree_util.tree_map(lambda x: x[take], (drawn.plant, drawn.initial, drawn.truth))
+            out = _to_host(program(*self._place((*block, counts))))
+            keep = np.concatenate([d_ * q + np.arange(c) for d_, c in enumerate(counts)])
+            rows.append(jax.tree_util.tree_map(lambda x: x[keep], out))
+            if on_block is not None:
+                on_block(len(part))
+        rows = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *rows)
+        return {"index": indices, **drawn.values, **rows}
 
     def trajectories(self, case: Case, controller: str, count: int) -> dict:
         """Downsampled traces (every `trajectory_dt`) of the first `count` samples."""

@@ -40,8 +40,9 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .. import limits
+from ..scenario import MAX_STEPS_LIMIT, SEED_LIMIT, Scenario, ScenarioError, _choice, from_dict, read_toml, to_toml
 from ..scenario import SCHEMA as SCENARIO_SCHEMA
-from ..scenario import Scenario, ScenarioError, from_dict, read_toml, to_toml
 from ..scenario import number as _number
 from .samplers import ARM_PARAMETERS, Sampler
 
@@ -50,6 +51,10 @@ from .samplers import ARM_PARAMETERS, Sampler
 #: same initial estimates (issue 3, item 5)
 CONTROLLERS = ("adaptive", "frozen")
 Q0_KINDS = ("base", "uniform", "grid", "points")
+#: "unrolled": jaxadapt.engine.simulate_batch, metrics folded in the integration;
+#: "diffrax": jax.vmap(simulate) with a saved trace, the reference path
+ENGINES = ("unrolled", "diffrax")
+DEFAULT_LANES = {"unrolled": 128, "diffrax": 16}
 
 SWEEP_SCHEMA: dict[str, dict[str, Any]] = {
     "sweep": {
@@ -57,7 +62,8 @@ SWEEP_SCHEMA: dict[str, dict[str, Any]] = {
         "n": None,  # samples per case; derived from the grid/points for q0 = "grid" | "points"
         "seed": 0,
         "chunk": 256,  # rollouts per stored chunk (resume granularity)
-        "lanes": 16,  # rollouts per device per compiled call (fixes the compiled batch)
+        "lanes": None,  # rollouts at once per device (fixes the compiled batch); default 128 unrolled, 16 diffrax
+        "engine": "unrolled",  # "unrolled" (jaxadapt.engine) or "diffrax" (jax.vmap(simulate), the reference)
         "controllers": ["adaptive"],
         "trajectories": 0,  # downsampled trajectories of the first samples, as npz
         "trajectory_dt": 0.1,
@@ -105,6 +111,7 @@ class SweepSpec:
     seed: int
     chunk: int
     lanes: int
+    engine: str
     controllers: tuple[str, ...]
     trajectories: int
     trajectory_dt: float
@@ -265,7 +272,11 @@ def _build_scenario(raw: dict, where: str, steps_per_second: float) -> tuple[Sce
     if "max_steps" not in sim:
         t1 = sim.get("t1", SCENARIO_SCHEMA["simulation"]["t1"])
         if isinstance(t1, int | float) and not isinstance(t1, bool) and math.isfinite(t1) and t1 > 0:
-            sim["max_steps"] = max(1000, int(math.ceil(steps_per_second * t1)))
+            steps = steps_per_second * t1
+            if not steps < MAX_STEPS_LIMIT:
+                raise ScenarioError(f"{where} [simulation] t1: {t1!r} s at [sweep] steps_per_second = "
+                                    f"{steps_per_second:g} is {steps:.3g} steps, more than max_steps allows")
+            sim["max_steps"] = max(1000, int(math.ceil(steps)))
     try:
         scenario = from_dict(raw)
     except ScenarioError as e:
@@ -292,9 +303,11 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
         base_path = base_dir / get("base")
         base_raw, _ = read_toml(base_path, "[sweep] base")
         hashes["base"] = {"path": str(base_path), "sha256": sha256(base_path)}
-    seed = _number(get("seed"), "[sweep] seed", nonnegative=True, integer=True)
+    seed = _number(get("seed"), "[sweep] seed", nonnegative=True, integer=True, below=SEED_LIMIT)
     chunk = _number(get("chunk"), "[sweep] chunk", positive=True, integer=True)
-    lanes = _number(get("lanes"), "[sweep] lanes", positive=True, integer=True)
+    engine = _choice(get("engine"), "[sweep] engine", ENGINES)
+    lanes = DEFAULT_LANES[engine] if get("lanes") is None else get("lanes")
+    lanes = _number(lanes, "[sweep] lanes", positive=True, integer=True)
     trajectories = _number(get("trajectories"), "[sweep] trajectories", nonnegative=True, integer=True)
     trajectory_dt = _number(get("trajectory_dt"), "[sweep] trajectory_dt", positive=True)
     steps_per_second = _number(get("steps_per_second"), "[sweep] steps_per_second", positive=True)
@@ -346,19 +359,43 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
     title = get("title") or name
     if not isinstance(title, str):
         raise ScenarioError("[sweep] title: expected a string")
-    return SweepSpec(
+    spec = SweepSpec(
         path=None if path is None else Path(path),
         name=name,
         title=title,
         seed=seed,
         chunk=chunk,
         lanes=lanes,
+        engine=engine,
         controllers=tuple(controllers),
         trajectories=trajectories,
         trajectory_dt=trajectory_dt,
         cases=tuple(cases),
         hashes=hashes,
     )
+    check_sweep_memory(spec, 1)
+    return spec
+
+
+def check_sweep_memory(spec: SweepSpec, devices: int) -> None:
+    """Refuse a sweep whose kept trajectories or, on the "diffrax" engine, whose
+    in-flight batch (`lanes` rollouts per device, each saving its trace at every
+    save time) exceed the memory limit (`jaxadapt.limits`). The streaming engine
+    keeps no trace."""
+    for case in spec.cases:
+        sc = case.scenario
+        n, m = sc.design.A.shape[0], sc.design.C.shape[0]
+        per_time = limits.trace_size(n, m) * limits.ITEM * 2  # the buffer and a copy
+        t1 = float(sc.ts[-1])
+        if getattr(spec, "engine", "diffrax") == "diffrax":
+            where = f"[sweep] lanes = {spec.lanes} x {devices} device(s), [simulation] save_dt (case {case.name})"
+            batch = spec.lanes * devices * len(sc.ts)
+            limits.check_memory(batch * per_time, f"the batch in flight ({batch:,} saved rollout-times)", where)
+        if spec.trajectories:
+            count = limits.save_count(t1, spec.trajectory_dt, "[sweep] trajectory_dt")
+            kept = min(spec.trajectories, case.n) * count
+            limits.check_memory(kept * per_time, f"the kept trajectories ({kept:,} rollout-times)",
+                                f"[sweep] trajectories, trajectory_dt (case {case.name})")
 
 
 def controller_design(design, controller: str):

@@ -7,30 +7,38 @@
     DIR/summary.json, DIR/plots/*.png       see report.py, plots.py
 
 Nothing is ever half-written: every file goes through `atomic_write` (write to a
-temporary name in the same folder, then `os.replace`). A killed sweep loses at
-most the chunk in flight, and `--resume` recomputes exactly the missing chunks;
-since a chunk's rows depend only on the seed and the sample indices, the
-resumed table is identical to an uninterrupted one.
+temporary name in the same folder, then `os.replace`). The manifest records the
+sha256 of every chunk and trajectory file (before the file is renamed into
+place). `--resume` verifies each chunk against it and recomputes, saying which
+on stderr, every chunk that is missing, unrecorded, damaged (hash mismatch) or
+unreadable; since a chunk's rows depend only on the seed and the sample indices,
+the resumed table is identical to an uninterrupted one.
 """
 
 import csv
 import datetime
+import hashlib
 import io
 import json
 import math
+import sys
 from pathlib import Path
 
 import jax
 import numpy as np
 
 from .. import __version__
-from ..run import atomic_write
+from ..files import atomic_write, npz_bytes, remove_stale_temporaries, sha256_file, write_bytes
 from ..scenario import ScenarioError
 from ..simulate import STATUSES
 from .spec import SweepSpec
 
 MANIFEST = "manifest.json"
-FORMAT = 1
+#: 2: the manifest records each chunk's sha256 under "sha256" (path in DIR -> hex digest)
+FORMAT = 2
+#: what `jaxadapt sweep` writes into its folder (checked before it starts)
+OUTPUT_FILES = (MANIFEST, "rollouts.csv", "summary.json")
+OUTPUT_DIRS = ("chunks", "plots", "trajectories")
 #: the table's columns, in order (docs/sweeps.md explains each)
 SAMPLED = ("q1_0", "q2_0", "L1", "L2", "M1", "M2", "dB_hat0", "dG_hat0", "dK0")
 RESULTS = (
@@ -60,6 +68,7 @@ def manifest_for(spec: SweepSpec) -> dict:
         "seed": spec.seed,
         "chunk": spec.chunk,
         "lanes": spec.lanes,
+        "engine": spec.engine,
         "units": [
             {"case": c.name, "controller": k, "n": c.n, "chunks": math.ceil(c.n / spec.chunk)} for c, k in spec.units()
         ],
@@ -67,7 +76,7 @@ def manifest_for(spec: SweepSpec) -> dict:
 
 
 #: manifest entries that must agree for a resume (what determines the rows)
-_IDENTITY = ("format", "config_sha256", "jaxadapt_version", "x64", "seed", "chunk", "lanes", "units")
+_IDENTITY = ("format", "config_sha256", "jaxadapt_version", "x64", "seed", "chunk", "lanes", "engine", "units")
 
 
 def _write_json(path, data):
@@ -83,20 +92,91 @@ class Store:
         self.writer = writer  # only one process of a multi-host run writes
         path = self.out / MANIFEST
         want = manifest_for(spec)
+        self._verified: set[str] = set()  # chunk names known good (checked on resume, or written here)
         if path.exists() and (writer or resume):  # other processes of a multi-host run trust process 0
-            have = json.loads(path.read_text())
             if not resume:
                 raise ResumeError(
                     f"{self.out} already holds a sweep ({MANIFEST}); pass --resume to continue it, "
                     "or choose another --out"
                 )
+            try:
+                have = json.loads(path.read_text())
+                if not isinstance(have, dict):
+                    raise ValueError("not a JSON object")
+            except (ValueError, UnicodeDecodeError) as e:
+                raise ResumeError(
+                    f"{path}: damaged ({e}), so its chunks cannot be verified; remove the folder "
+                    "or choose another --out"
+                ) from None
             self._check(have, want)
             self.manifest = have
+            self.manifest.setdefault("sha256", {})
+            self._verify()
         else:
-            self.manifest = {**want, "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
+            self.manifest = {**want, "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+                             "sha256": {}}
             if writer:
                 self.out.mkdir(parents=True, exist_ok=True)
                 _write_json(path, self.manifest)
+
+    def _log(self, message: str):
+        if self.writer:
+            print(f"jaxadapt: {message}", file=sys.stderr, flush=True)
+
+    def _problem(self, path: Path, expect_index=None) -> str | None:
+        """Why the file at `path` cannot be used (None: it can)."""
+        name = path.relative_to(self.out).as_posix()
+        recorded = self.manifest["sha256"].get(name)
+        if recorded is None:
+            return "not recorded in the manifest"
+        try:
+            if sha256_file(path) != recorded:
+                return "damaged: its sha256 differs from the manifest's"
+            with open(path, "rb") as fh, np.load(fh) as f:  # our handle: np.load leaks its own on a bad zip
+                data = {key: f[key] for key in f.files}
+        except Exception as e:  # truncated, zeroed, unreadable: all the same to a resume
+            return f"unreadable ({type(e).__name__})"
+        if expect_index is not None and not np.array_equal(data.get("index"), expect_index):
+            return "holds other samples than expected"
+        return None
+
+    def _verify(self):
+        """On resume: check every chunk and trajectory file; say which are recomputed."""
+        if self.writer:
+            for folder in ("chunks", "trajectories"):
+                remove_stale_temporaries(self.out / folder, ".*.npz.*")
+        missing, bad = [], []
+        for case, controller, k, start, stop in self.chunks():
+            path = self.chunk_path(case.name, controller, k)
+            if not path.exists():
+                missing.append(path.name)
+                continue
+            problem = self._problem(path, np.arange(start, stop))
+            if problem is None:
+                self._verified.add(path.name)
+            else:
+                bad.append(path.name)
+                self._log(f"{path}: {problem}; recomputing it")
+        for case, controller in self.spec.units():
+            path = self.trajectory_path(case.name, controller)
+            if path.exists() and (problem := self._problem(path)) is not None:
+                self._log(f"{path}: {problem}; recomputing it")
+                if self.writer:
+                    path.unlink(missing_ok=True)
+        total = len(missing) + len(bad) + len(self._verified)
+        shown = ", ".join(missing[:8]) + (", ..." if len(missing) > 8 else "")
+        self._log(
+            f"resuming {self.out}: {len(self._verified)} of {total} chunks verified, recomputing "
+            f"{len(missing)} missing" + (f" ({shown})" if missing else "") + f" and {len(bad)} damaged"
+        )
+
+    def _record_and_write(self, path: Path, data: dict):
+        """Record the file's sha256 in the manifest, then write it (a kill in between
+        leaves a recorded but missing file: recomputed on resume)."""
+        blob = npz_bytes(data)
+        self.manifest["sha256"][path.relative_to(self.out).as_posix()] = hashlib.sha256(blob).hexdigest()
+        _write_json(self.out / MANIFEST, self.manifest)
+        write_bytes(path, blob)
 
     def _check(self, have, want):
         sweep_have = have.get("files", {}).get("sweep", {})
@@ -127,15 +207,22 @@ class Store:
         return self.out / "chunks" / f"{case}.{controller}.{k:05d}.npz"
 
     def has_chunk(self, case, controller, k) -> bool:
-        return self.chunk_path(case, controller, k).exists()
+        """Whether the chunk exists and was verified (on resume) or written by this run."""
+        return self.chunk_path(case, controller, k).name in self._verified
 
     def write_chunk(self, case, controller, k, rows: dict):
         if self.writer:
-            atomic_write(self.chunk_path(case, controller, k), lambda tmp: np.savez(tmp, **rows))
+            path = self.chunk_path(case, controller, k)
+            self._record_and_write(path, rows)
+            self._verified.add(path.name)
 
     def read_chunk(self, case, controller, k) -> dict:
-        with np.load(self.chunk_path(case, controller, k)) as f:
-            return {key: f[key] for key in f.files}
+        path = self.chunk_path(case, controller, k)
+        try:
+            with open(path, "rb") as fh, np.load(fh) as f:
+                return {key: f[key] for key in f.files}
+        except Exception as e:
+            raise ResumeError(f"{path}: unreadable ({type(e).__name__}: {e}); rerun with --resume to recompute it") from None
 
     def chunks(self):
         """(case, controller, k, start, stop) of every chunk, in table order."""
@@ -149,7 +236,7 @@ class Store:
 
     def write_trajectories(self, case, controller, data: dict):
         if self.writer:
-            atomic_write(self.trajectory_path(case, controller), lambda tmp: np.savez(tmp, **data))
+            self._record_and_write(self.trajectory_path(case, controller), data)
 
     # ---- the table
     def rows(self) -> dict:

@@ -2,15 +2,19 @@
 validate on held-out rollouts. The work is in `train`, `validate` and `scenario_config`."""
 
 import copy
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from ..run import atomic_write
+from ..files import atomic_write
 from ..scenario import load, to_toml
 from .params import Tunable
 
 TUNED = "tuned.toml"
+#: what `jaxadapt tune` writes into its folder (checked before it starts)
+OUTPUT_FILES = ("checkpoint.npz", "checkpoint.prev.npz", "history.csv", "loss.png", TUNED, "validation.json",
+                "validation.md")
 
 
 def scenario_config(base_config: dict, tunable: Tunable) -> dict:
@@ -38,12 +42,18 @@ def write_tuned(out: Path, problem, tunable: Tunable):
 
 
 def main(args) -> int:
+    from ..files import check_dir
     from .config import load_problem
+    from .train import check_fresh
+
+    problem = load_problem(args.file)
+    out = check_dir(args.out, "--out", files=OUTPUT_FILES)
+    check_fresh(out, args.resume)
     from .train import plot_history, train
     from .validate import markdown, validate, write
 
-    problem = load_problem(args.file)
-    out = Path(args.out)
+    for w in problem.base.warnings:
+        print(f"jaxadapt: warning: [problem] base: {w}", file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
     n = problem.config["optimizer"]["iterations"]
     b = problem.config["batch"]
@@ -56,9 +66,12 @@ def main(args) -> int:
     plot_history(result.history, out / "loss.png", title=f"jaxadapt tune {Path(args.file).name}")
     tuned = write_tuned(out, problem, result.tunable)
     print(f"wrote {out / TUNED}, {out / 'history.csv'}, {out / 'loss.png'}", flush=True)
+    for w in tuned.warnings:
+        print(f"jaxadapt: warning: {TUNED}: {w}", file=sys.stderr)
     report = validate(problem, tuned, progress=lambda m: print(m, flush=True))
     from .train import constants
 
+    report["warnings"] = {"base": list(problem.base.warnings), "tuned": list(tuned.warnings)}
     report["default_constants"] = constants(problem.tunable)
     report["tuned_constants"] = constants(result.tunable)
     report["training"] = {"iterations": len(result.history),

@@ -13,11 +13,12 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from .. import limits
 from ..filters import REALISATIONS
 from ..regulator import SWITCHES
-from ..scenario import Scenario, ScenarioError, check_keys, load, read_toml
+from ..scenario import MAX_MAGNITUDE, MAX_STEPS_LIMIT, SEED_LIMIT, Scenario, ScenarioError, check_keys, load, read_toml
 from ..scenario import number as _number
-from ..simulate import SOLVERS, Integrator, save_times
+from ..simulate import BATCHINGS, SOLVERS, Integrator, save_times
 from ..sweep.samplers import Sampler
 from .objective import Objective, check_output_matrix
 from .params import LEAVES, Tunable, filter_spec, tunable_from_scenario
@@ -39,8 +40,8 @@ SCHEMA: dict[str, dict[str, Any]] = {
         "settle_window": 0.2, "fall_weight": 10.0, "cost_cap": 10.0, "certificate_weight": 0.0,
     },
     "integrator": {
-        "solver": "tsit5", "rtol": 1e-6, "atol": 1e-8, "dt": None, "max_steps": 4000, "y_max": math.pi,
-        "state_max": 1e4, "realisation": "reduced",
+        "solver": "rk4", "rtol": 1e-6, "atol": 1e-8, "dt": 0.01, "max_steps": 4000, "y_max": math.pi,
+        "state_max": 1e4, "realisation": "reduced", "batching": "unrolled",
     },
     "optimizer": {"iterations": 60, "learning_rate": 0.05, "schedule": "cosine", "warmup": 5, "clip_norm": 1.0},
     "validate": {
@@ -83,8 +84,8 @@ def _vector(v, where, n):
         a = np.array(v, dtype=float)
     except (TypeError, ValueError):
         raise ScenarioError(f"{where}: expected {n} numbers") from None
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
-        raise ScenarioError(f"{where}: expected {n} finite numbers, got {v!r}")
+    if a.shape != (n,) or not np.all(np.isfinite(a)) or np.any(np.abs(a) > MAX_MAGNITUDE):
+        raise ScenarioError(f"{where}: expected {n} finite numbers of magnitude at most {MAX_MAGNITUDE:g}, got {v!r}")
     return a
 
 
@@ -145,14 +146,15 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     ic["solver"] = _choice(get("integrator", "solver"), "[integrator] solver", sorted(SOLVERS))
     ic["rtol"] = _number(get("integrator", "rtol"), "[integrator] rtol", positive=True)
     ic["atol"] = _number(get("integrator", "atol"), "[integrator] atol", positive=True)
-    dt = get("integrator", "dt")
-    ic["dt"] = None if dt is None else _number(dt, "[integrator] dt", positive=True)
-    if ic["solver"] == "rk4" and ic["dt"] is None:
-        raise ScenarioError("[integrator] dt: solver 'rk4' is fixed-step and needs dt")
-    ic["max_steps"] = _number(get("integrator", "max_steps"), "[integrator] max_steps", positive=True, integer=True)
+    # the gradient runs through the engine's lockstep integration: fixed steps, with
+    # every saved time on the step grid (docs/tuning.md)
+    ic["dt"] = _number(get("integrator", "dt"), "[integrator] dt", positive=True)
+    ic["max_steps"] = _number(get("integrator", "max_steps"), "[integrator] max_steps", positive=True, integer=True,
+                              below=MAX_STEPS_LIMIT)
     ic["y_max"] = _number(get("integrator", "y_max"), "[integrator] y_max", positive=True)
     ic["state_max"] = _number(get("integrator", "state_max"), "[integrator] state_max", positive=True)
     ic["realisation"] = _choice(get("integrator", "realisation"), "[integrator] realisation", REALISATIONS)
+    ic["batching"] = _choice(get("integrator", "batching"), "[integrator] batching", BATCHINGS)
     try:
         tunable = tunable_from_scenario(base, poles["observer_poles"], poles["reference_poles"],
                                         switch="continuous", realisation=ic["realisation"])
@@ -162,7 +164,7 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     # ---- batch
     bc = cfg["batch"]
     bc["size"] = _number(get("batch", "size"), "[batch] size", positive=True, integer=True)
-    bc["seed"] = _number(get("batch", "seed"), "[batch] seed", nonnegative=True, integer=True)
+    bc["seed"] = _number(get("batch", "seed"), "[batch] seed", nonnegative=True, integer=True, below=SEED_LIMIT)
     if not isinstance(get("batch", "resample"), bool):
         raise ScenarioError(f"[batch] resample: expected true or false, got {get('batch', 'resample')!r}")
     bc["resample"] = get("batch", "resample")
@@ -181,8 +183,15 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     oc = cfg["objective"]
     oc["t1"] = _number(get("objective", "t1"), "[objective] t1", positive=True)
     oc["save_dt"] = _number(get("objective", "save_dt"), "[objective] save_dt", positive=True)
+    per_save = oc["save_dt"] / ic["dt"]
+    if abs(per_save - round(per_save)) > 1e-9 * per_save or round(per_save) < 1:
+        raise ScenarioError(f"[integrator] dt: must divide [objective] save_dt = {oc['save_dt']:g} into whole steps, "
+                            f"got {ic['dt']:g}")
     if oc["save_dt"] > oc["t1"]:
         raise ScenarioError(f"[objective] save_dt: must not exceed t1 = {oc['t1']}")
+    per_t1 = oc["t1"] / oc["save_dt"]
+    if abs(per_t1 - round(per_t1)) > 1e-9 * per_t1:
+        raise ScenarioError(f"[objective] t1: must be a whole number of save_dt = {oc['save_dt']:g}, got {oc['t1']:g}")
     oc["cvar_alpha"] = _number(get("objective", "cvar_alpha"), "[objective] cvar_alpha", nonnegative=True, below=1.0)
     for key in ("rho", "settle_weight", "fall_weight", "certificate_weight"):
         oc[key] = _number(get("objective", key), f"[objective] {key}", nonnegative=True)
@@ -207,7 +216,7 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     # ---- validate
     vc = cfg["validate"]
     vc["size"] = _number(get("validate", "size"), "[validate] size", positive=True, integer=True)
-    vc["seed"] = _number(get("validate", "seed"), "[validate] seed", nonnegative=True, integer=True)
+    vc["seed"] = _number(get("validate", "seed"), "[validate] seed", nonnegative=True, integer=True, below=SEED_LIMIT)
     if vc["seed"] == bc["seed"]:
         raise ScenarioError("[validate] seed: must differ from [batch] seed (held-out rollouts)")
     t1 = get("validate", "t1")
@@ -218,11 +227,13 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     vc["switches"] = [_choice(s, "[validate] switches", SWITCHES) for s in switches]
     vc["rtol"] = _number(get("validate", "rtol"), "[validate] rtol", positive=True)
     vc["atol"] = _number(get("validate", "atol"), "[validate] atol", positive=True)
-    vc["max_steps"] = _number(get("validate", "max_steps"), "[validate] max_steps", positive=True, integer=True)
+    vc["max_steps"] = _number(get("validate", "max_steps"), "[validate] max_steps", positive=True, integer=True,
+                              below=MAX_STEPS_LIMIT)
     vc["chunk"] = _number(get("validate", "chunk"), "[validate] chunk", positive=True, integer=True)
     vc["cvar_alpha"] = _number(get("validate", "cvar_alpha"), "[validate] cvar_alpha", nonnegative=True, below=1.0)
 
-    integrator = Integrator(solver=ic["solver"], rtol=ic["rtol"], atol=ic["atol"], dt=ic["dt"],
+    check_tune_memory(cfg, base)
+    integrator = Integrator(solver=ic["solver"], rtol=ic["rtol"], atol=ic["atol"], dt=ic["dt"], batching=ic["batching"],
                             max_steps=ic["max_steps"], y_max=ic["y_max"], state_max=ic["state_max"])
     base_text = resolved.read_text()
     fingerprint = hashlib.sha256(((text or repr(sorted(raw.items()))) + base_text).encode()).hexdigest()[:16]
@@ -231,3 +242,22 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
         spec=filter_spec(tunable, train), sampler=sampler, objective=objective, integrator=integrator,
         ts=save_times(oc["t1"], oc["save_dt"]),
     )
+
+
+def check_tune_memory(cfg: dict, base: Scenario) -> None:
+    """Refuse a training batch (every rollout keeps `max_steps` reverse-mode
+    checkpoints of its state, `objective.adjoint`) or a validation chunk (each
+    saving its trace) above the memory limit (`jaxadapt.limits`)."""
+    n, m = base.design.A.shape[0], base.design.C.shape[0]
+    p = np.asarray(base.initial.plant).shape[0]
+    b, ic, oc, vc = cfg["batch"], cfg["integrator"], cfg["objective"], cfg["validate"]
+    state = limits.state_size(n, m, p, ic["realisation"])
+    trace = limits.trace_size(n, m)
+    count = limits.save_count(oc["t1"], oc["save_dt"], "[objective] t1, save_dt")
+    # a checkpoint holds the state and the solver's FSAL derivative; the saved trace and its cotangent
+    train_bytes = b["size"] * (2 * ic["max_steps"] * state + 2 * count * trace) * limits.ITEM
+    limits.check_memory(train_bytes, f"a training batch ({b['size']} rollouts x {ic['max_steps']:,} checkpoints)",
+                        "[batch] size, [integrator] max_steps")
+    count = limits.save_count(vc["t1"], oc["save_dt"], "[validate] t1, [objective] save_dt")
+    limits.check_memory(vc["chunk"] * count * trace * limits.ITEM * 2,
+                        f"a validation chunk ({vc['chunk']} rollouts x {count:,} save times)", "[validate] chunk, t1")

@@ -25,23 +25,19 @@ gradient is zero unless the weight is positive and the margin is violated.
 import math
 from typing import NamedTuple
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._types import Array, Float
-from ..closed_loop import ClosedLoop
-from ..design import spr_pair
+from .._types import Array, Float, Int, Scalar
+from ..design import Certificate
+from ..engine import AbstractReducer, finish_batch, plant_axes, simulate_batch, simulate_lockstep
+from ..metrics import certificate
 from ..setup import Design, Initial, initial_state, make_loop
-from ..simulate import OK, Integrator, simulate
+from ..simulate import OK, Integrator
 from ..sweep.samplers import Sampler, draw_batch
 from .params import Tunable
-
-#: sqrt below this argument is taken as zero (keeps gradients finite at zero)
-_TINY = 1e-300
-
 
 def _weight(default):
     return eqx.field(converter=lambda x: jnp.asarray(x, dtype=float), default=default)
@@ -92,107 +88,92 @@ def make_batch(sampler: Sampler, base, seed: int, indices) -> Batch:
     return Batch(sample.plant, sample.initial, factor)
 
 
-def _safe_sqrt(x):
-    ok = x > _TINY
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
+class CostAccumulator(NamedTuple):
+    """Running parts of one rollout's cost over the saved times folded so far."""
+
+    count: Int[Array, ""]
+    t_prev: Scalar
+    f_prev: Scalar  # y'y + rho u'u at t_prev
+    c_prev: Scalar  # max(0, -margin) at t_prev
+    track: Scalar
+    certificate: Scalar
+    settle: Scalar  # sum over the settle window of z / (1 + z)
 
 
-def _lambda_max_gram(N: Float[Array, "n m"]):
-    """Largest eigenvalue of N^T N for m <= 2, in closed form (no eig: finite gradients
-    also where N = 0 or the eigenvalues coincide)."""
-    G = N.T @ N
-    if G.shape[0] == 1:
-        return G[0, 0]
-    a, b, c = G[0, 0], G[0, 1], G[1, 1]
-    return 0.5 * (a + c) + _safe_sqrt(0.25 * (a - c) ** 2 + b**2)
+class CostReducer(AbstractReducer):
+    """The objective's parts (module docstring) folded over the saved times, as the
+    engine integrates (`jaxadapt.engine`): trapezoids for J_track and J_cert, the
+    window sum for J_settle."""
+
+    objective: Objective
+    certificate: Certificate
+    window_from: Int[Array, ""]  # first saved index of the settle window
+    window_size: Int[Array, ""]
+
+    def start(self, loop, t, state) -> CostAccumulator:
+        zero = jnp.zeros_like(t)
+        empty = CostAccumulator(jnp.asarray(0, jnp.int32), zero, zero, zero, zero, zero, zero)
+        return self.update(loop, empty, t, state)
+
+    def update(self, loop, acc: CostAccumulator, t, state) -> CostAccumulator:
+        o = self.objective
+        y = loop.plant.output(state.plant)
+        u = loop.input(t, state)
+        y2 = jnp.sum(y**2)
+        f = y2 + o.rho * jnp.sum(u**2)
+        margin = self.certificate(loop.observer.C, loop.regulator.filters.matrices(state.Y), state.B_hat, state.K)
+        c = jnp.maximum(0.0, -margin)
+        half_dt = jnp.where(acc.count == 0, 0.0, 0.5 * (t - acc.t_prev))
+        z = y2 / o.settle_tol**2
+        in_window = acc.count >= self.window_from
+        return CostAccumulator(
+            count=acc.count + 1, t_prev=t, f_prev=f, c_prev=c,
+            track=acc.track + half_dt * (f + acc.f_prev),
+            certificate=acc.certificate + half_dt * (c + acc.c_prev),
+            settle=acc.settle + jnp.where(in_window, z / (1 + z), 0.0),
+        )  # fmt: skip
+
+    def finish(self, loop, ts, acc: CostAccumulator, final, status, t_final, num_steps, truth=None) -> dict:
+        """The parts of the cost: saved times after a fall count 1 in J_settle."""
+        o = self.objective
+        horizon = ts[-1] - ts[0]
+        missing = self.window_size - jnp.clip(acc.count - self.window_from, 0, self.window_size)
+        settle = (acc.settle + missing) / self.window_size
+        fall = jnp.where(status == OK, 0.0, (ts[-1] - t_final) / horizon)
+        cost = o.cost_cap * jnp.tanh((acc.track + o.settle_weight * settle) / o.cost_cap) + o.fall_weight * fall
+        return {"cost": cost, "track": acc.track, "settle": settle, "fall": fall,
+                "certificate": acc.certificate / horizon, "status": status, "t_final": t_final,
+                "final_max_abs_y": jnp.max(jnp.abs(loop.plant.output(final.plant))), "num_steps": num_steps}
 
 
-def margin_fn(design: Design, filters):
-    """margin(state): the left side of (35), as `jaxadapt.design.certificate_margin`
-    computes it, written so that reverse mode is finite everywhere (Y = 0 at t = 0).
+def cost_reducer(design: Design, ts, objective: Objective) -> CostReducer:
+    ts = jnp.asarray(ts)
+    window = ts >= ts[-1] - objective.settle_window * (ts[-1] - ts[0])
+    return CostReducer(objective, certificate(design), jnp.argmax(window), jnp.sum(window))
 
-    Requires C with orthonormal rows (||P Z C^T C|| = ||P Z C^T||) and m <= 2."""
-    C = design.C
-    P, _, _ = spr_pair(design.A_m, C, design.Q)
-    lam = jnp.linalg.eigvalsh(P)[0]
 
-    def margin(state):
-        Yi = filters.matrices(state.Y)
-        YB = jnp.einsum("ijk,kl->jil", Yi, state.B_hat).reshape(Yi.shape[1], -1)
-        YBk = jnp.einsum("ijk,ki->j", Yi, state.B_hat @ state.K)
-        first = _safe_sqrt(_lambda_max_gram(P @ YB @ (YB.T @ C.T)))
-        v = P @ YBk
-        second = design.sigma0 * _safe_sqrt(jnp.sum(v**2))
-        return design.mu * lam - first - second
-
-    return margin
+def _rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reducer_fn, switch=None, lanes=None):
+    """Run `batch` from the tuned constants through the engine: fixed steps in
+    lockstep (differentiable) when the integrator has a `dt`, else adaptive."""
+    design = tunable.design(switch)
+    K = jax.vmap(lambda f: tunable.initial_gain(f, design.A_m))(batch.K_factor)
+    loop = make_loop(batch.plant, design)
+    axes = plant_axes(loop)
+    state0 = jax.vmap(lambda i: initial_state(loop, i))(batch.initial._replace(K=K))
+    reducer = reducer_fn(design)
+    ts = np.asarray(ts)
+    if integrator.dt is not None:
+        r = simulate_lockstep(loop, state0, ts, integrator, reducer, loop_axes=axes, layout=integrator.batching)
+    else:
+        r = simulate_batch(loop, state0, float(ts[-1]), integrator, t0=float(ts[0]), loop_axes=axes, lanes=lanes,
+                           reducer=reducer, ts=ts)  # fmt: skip
+    return finish_batch(loop, r, reducer, ts, loop_axes=axes)
 
 
 def check_output_matrix(C) -> None:
-    """The objective's margin needs C C^T = I and m <= 2 (the arm's C)."""
-    C = np.asarray(C)
-    if C.shape[0] > 2 or not np.allclose(C @ C.T, np.eye(C.shape[0])):
-        raise ValueError("C: the tuning objective needs orthonormal rows and at most 2 outputs")
-
-
-def _trace(loop: ClosedLoop, design: Design):
-    margin = margin_fn(design, loop.regulator.filters)
-
-    def f(t, state, args=None):
-        out = loop.outputs(state)
-        return {"y": out["y"], "u": out["u"], "margin": margin(state)}
-
-    return f
-
-
-def adjoint(integrator: Integrator) -> diffrax.RecursiveCheckpointAdjoint:
-    """Reverse mode through the solve, checkpointing every step (memory: `max_steps`
-    copies of the loop's carry per rollout, so size `max_steps` to the horizon).
-
-    Why not diffrax's default (about sqrt(2 max_steps) checkpoints, recomputing the
-    rest): with equinox 0.13.8 / diffrax 0.7.2 under `jit`, when the terminating event
-    stops a solve early, that schedule silently drops the cotangent of some saved
-    values (their gradient comes back exactly zero; `tests/test_tune.py` checks the
-    gradient of a batch with a falling rollout against finite differences). Storing
-    every step takes the schedule's special case, which is exact, and also avoids
-    the recomputation."""
-    return diffrax.RecursiveCheckpointAdjoint(checkpoints=integrator.max_steps)
-
-
-def _trapezoid(ts, f, valid):
-    w = valid[1:] & valid[:-1]
-    return jnp.sum(jnp.where(w, 0.5 * (f[1:] + f[:-1]) * jnp.diff(ts), 0.0))
-
-
-def cost_from_trace(ts, trace: dict, valid, status, t_final, objective: Objective) -> dict:
-    """The parts of one rollout's cost (module docstring) from its saved y, u and margin."""
-    o = objective
-    horizon = ts[-1] - ts[0]
-    y2 = jnp.sum(trace["y"] ** 2, -1)
-    track = _trapezoid(ts, y2 + o.rho * jnp.sum(trace["u"] ** 2, -1), valid)
-    window = ts >= ts[-1] - o.settle_window * horizon
-    z = y2 / o.settle_tol**2
-    settle = jnp.sum(jnp.where(window, jnp.where(valid, z / (1 + z), 1.0), 0.0)) / jnp.sum(window)
-    fall = jnp.where(status == OK, 0.0, (ts[-1] - t_final) / horizon)
-    cost = o.cost_cap * jnp.tanh((track + o.settle_weight * settle) / o.cost_cap) + o.fall_weight * fall
-    out = {"cost": cost, "track": track, "settle": settle, "fall": fall}
-    if "margin" in trace:
-        out["certificate"] = _trapezoid(ts, jnp.maximum(0.0, -trace["margin"]), valid) / horizon
-    return out
-
-
-def rollout_cost(
-    tunable: Tunable, plant, initial: Initial, K_factor, ts, integrator: Integrator, objective: Objective,
-    switch: str | None = None,
-) -> dict:
-    """One rollout from the tuned constants: its cost parts, status and t_f."""
-    design = tunable.design(switch)
-    initial = initial._replace(K=tunable.initial_gain(K_factor, design.A_m))
-    loop = make_loop(plant, design)
-    r = simulate(loop, initial_state(loop, initial), ts, integrator, saveat_fn=_trace(loop, design), adjoint=adjoint(integrator))
-    out = cost_from_trace(ts, r.states, r.valid, r.status, r.t_final, objective)
-    out.update(status=r.status, t_final=r.t_final, final_max_abs_y=jnp.max(jnp.abs(r.final["y"])), num_steps=r.num_steps)
-    return out
+    """The engine's certificate margin is plain arithmetic for at most 2 outputs."""
+    if np.asarray(C).shape[0] > 2:
+        raise ValueError("C: the tuning objective's certificate margin needs at most 2 outputs")
 
 
 def aggregate(costs: Float[Array, " N"], alpha: float):
@@ -206,9 +187,8 @@ def aggregate(costs: Float[Array, " N"], alpha: float):
 def batch_loss(
     tunable: Tunable, batch: Batch, ts, integrator: Integrator, objective: Objective, switch: str | None = None
 ):
-    """(loss, per-rollout parts): aggregate(J) + certificate_weight mean(J_cert)."""
-    parts = jax.vmap(
-        lambda p, i, f: rollout_cost(tunable, p, i, f, ts, integrator, objective, switch)
-    )(batch.plant, batch.initial, batch.K_factor)
+    """(loss, per-rollout parts): aggregate(J) + certificate_weight mean(J_cert), on
+    the engine (`jax.grad` needs the integrator's fixed step `dt`: lockstep)."""
+    parts = _rollouts(tunable, batch, ts, integrator, lambda d: cost_reducer(d, ts, objective), switch)
     loss = aggregate(parts["cost"], objective.cvar_alpha) + objective.certificate_weight * jnp.mean(parts["certificate"])
     return loss, parts

@@ -2,6 +2,10 @@
 checkpoint after every iteration (atomic, so a kill never leaves half a file),
 resume from the last checkpoint, `history.csv` and a loss curve.
 
+Each checkpoint holds the sha256 of its contents; the one before it is kept as
+`checkpoint.prev.npz`. A resume that finds the latest damaged (truncated,
+zeroed, bit-flipped) says so on stderr and falls back to the previous one.
+
 The expensive program (`loss_and_grad`) and the cheap optax update are jitted
 separately, at module level, with hashable static arguments: a second step, a
 second `train` call on the same problem, or a resumed run reuse the compiled
@@ -10,7 +14,10 @@ programs (`tests/test_tune.py` counts the cache entries).
 
 import csv
 import functools
+import hashlib
 import io
+import os
+import sys
 import time
 from pathlib import Path
 
@@ -20,18 +27,20 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ..run import atomic_write
+from ..files import atomic_write, npz_bytes, write_bytes
+from ..scenario import ScenarioError
 from .config import Problem
 from .objective import batch_loss, make_batch
 from .params import Tunable
 
 CHECKPOINT = "checkpoint.npz"
+PREVIOUS = "checkpoint.prev.npz"
 HISTORY = "history.csv"
 
 
 @eqx.filter_jit
 def loss_and_grad(params, static, batch, ts, integrator, objective):
-    """(loss, per-rollout parts, gradient w.r.t. the trained leaves)."""
+    """(loss, per-rollout parts, gradient w.r.t. the trained leaves); `ts` a tuple (static)."""
 
     def f(p):
         return batch_loss(eqx.combine(p, static), batch, ts, integrator, objective)
@@ -77,26 +86,95 @@ def constants(tunable: Tunable) -> dict:
     return out
 
 
+class CheckpointError(ScenarioError):
+    """A tuning folder's checkpoint is refused (another problem, or not asked to resume)."""
+
+
+class _Damaged(Exception):
+    pass
+
+
+def _digest(data: dict) -> str:
+    """sha256 over every entry's name, dtype, shape and bytes, in name order."""
+    h = hashlib.sha256()
+    for key in sorted(data):
+        a = np.ascontiguousarray(data[key])
+        h.update(f"{key}:{a.dtype.str}:{a.shape};".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def check_fresh(out, resume: bool) -> None:
+    """Refuse a folder holding a checkpoint unless resuming (it would be trained over)."""
+    found = [name for name in (CHECKPOINT, PREVIOUS) if (Path(out) / name).exists()]
+    if found and not resume:
+        raise CheckpointError(
+            f"{out} already holds a tuning checkpoint ({found[0]}); pass --resume to continue it, "
+            "or choose another --out"
+        )
+
+
 def _save_checkpoint(out: Path, problem: Problem, iteration: int, params, opt_state, history: list[dict]):
+    """checkpoint.npz, the one it replaces kept as checkpoint.prev.npz: at every
+    moment at least one complete checkpoint exists."""
     leaves = jax.tree_util.tree_leaves((params, opt_state))
     data = {f"leaf_{i}": np.asarray(x) for i, x in enumerate(leaves)}
     data["iteration"] = np.array(iteration)
     data["fingerprint"] = np.array(problem.fingerprint)
     data["history"] = np.array(_csv_text(history))
-    atomic_write(out / CHECKPOINT, lambda tmp: np.savez(tmp, **data))
+    data["sha256"] = np.array(_digest(data))
+    blob = npz_bytes(data)
+    if (out / CHECKPOINT).exists():
+        os.replace(out / CHECKPOINT, out / PREVIOUS)
+    write_bytes(out / CHECKPOINT, blob)
 
 
-def _load_checkpoint(path: Path, problem: Problem, params, opt_state):
-    with np.load(path) as z:
-        if str(z["fingerprint"]) != problem.fingerprint:
-            from ..scenario import ScenarioError
+def _read_checkpoint(path: Path) -> dict:
+    try:
+        with open(path, "rb") as fh, np.load(fh) as z:  # our handle: np.load leaks its own on a bad zip
+            data = {key: z[key] for key in z.files}
+        if str(data.pop("sha256")) != _digest(data):
+            raise _Damaged("its contents do not match their sha256")
+        return data
+    except _Damaged:
+        raise
+    except Exception as e:  # truncated, zeroed, unreadable, missing entries
+        raise _Damaged(f"unreadable ({type(e).__name__})") from None
 
-            raise ScenarioError(f"{path}: checkpoint of a different tune problem (remove it or use another --out)")
-        treedef = jax.tree_util.tree_structure((params, opt_state))
-        old = jax.tree_util.tree_leaves((params, opt_state))
+
+def _load_latest(out: Path, problem: Problem, params, opt_state):
+    """The newest usable checkpoint (the latest, else the previous one), or None."""
+    damaged = False
+    for name in (CHECKPOINT, PREVIOUS):
+        path = out / name
+        if not path.exists():
+            continue
+        try:
+            data = _read_checkpoint(path)
+        except _Damaged as e:
+            damaged = True
+            print(f"jaxadapt: {path}: damaged, {e}; set aside as {name}.damaged", file=sys.stderr, flush=True)
+            os.replace(path, out / f"{name}.damaged")  # never rotated into PREVIOUS, never read again
+            continue
+        if damaged:
+            print(f"jaxadapt: resuming from the previous checkpoint, {path}", file=sys.stderr, flush=True)
+        return _load_checkpoint(path, data, problem, params, opt_state)
+    if damaged:
+        print("jaxadapt: no usable checkpoint left; starting from iteration 0", file=sys.stderr, flush=True)
+    return None
+
+
+def _load_checkpoint(path: Path, z: dict, problem: Problem, params, opt_state):
+    if str(z["fingerprint"]) != problem.fingerprint:
+        raise CheckpointError(f"{path}: checkpoint of a different tune problem (remove it or use another --out)")
+    treedef = jax.tree_util.tree_structure((params, opt_state))
+    old = jax.tree_util.tree_leaves((params, opt_state))
+    try:
         leaves = [jnp.asarray(z[f"leaf_{i}"], dtype=jnp.result_type(x)) for i, x in enumerate(old)]
-        history = list(csv.DictReader(io.StringIO(str(z["history"]))))
-        iteration = int(z["iteration"])
+    except KeyError:
+        raise CheckpointError(f"{path}: holds other parameters than this problem trains") from None
+    history = list(csv.DictReader(io.StringIO(str(z["history"]))))
+    iteration = int(z["iteration"])
     params, opt_state = jax.tree_util.tree_unflatten(treedef, leaves)
     history = [{k: _parse(v) for k, v in row.items()} for row in history]
     return iteration, params, opt_state, history
@@ -128,17 +206,20 @@ class TrainResult(eqx.Module):
 def train(problem: Problem, out, *, resume: bool = False, progress: bool = True, callback=None) -> TrainResult:
     """Run the optax loop of `problem`, writing `out/checkpoint.npz` after every
     iteration and `out/history.csv`. With `resume`, continue from the checkpoint.
-    `callback(iteration, row)` runs after each checkpoint (tests use it to stop)."""
+    `callback(iteration, row)` runs after each checkpoint (tests use it to stop).
+    A folder holding a checkpoint is refused unless `resume`."""
     out = Path(out)
+    check_fresh(out, resume)
     out.mkdir(parents=True, exist_ok=True)
     params, static = eqx.partition(problem.tunable, problem.spec)
     optimizer, lr = optimizer_for(problem)
     opt_state = optimizer.init(params)
     start, history = 0, []
-    if resume and (out / CHECKPOINT).exists():
-        start, params, opt_state, history = _load_checkpoint(out / CHECKPOINT, problem, params, opt_state)
+    loaded = _load_latest(out, problem, params, opt_state) if resume else None
+    if loaded is not None:
+        start, params, opt_state, history = loaded
     n_iter = problem.config["optimizer"]["iterations"]
-    ts = jnp.asarray(problem.ts)
+    ts = tuple(problem.ts.tolist())  # static: the save grid is the step grid of the engine
     seed = problem.config["batch"]["seed"]
     bar = None
     if progress:

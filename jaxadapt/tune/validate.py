@@ -19,8 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..files import atomic_write
 from ..metrics import summarise_trace, trace_fn
-from ..run import atomic_write
 from ..scenario import Scenario
 from ..setup import initial_state, make_loop
 from ..simulate import Integrator, save_times, simulate

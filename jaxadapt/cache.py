@@ -1,0 +1,93 @@
+"""JAX's persistent compilation cache for the `jaxadapt` command.
+
+A second `jaxadapt simulate` (or sweep, tune, reproduce) of a scenario with the same
+shapes loads its compiled programs from disk instead of compiling them again.
+
+Where: `$JAXADAPT_CACHE_DIR` if set, else `$XDG_CACHE_HOME/jaxadapt/jax`, else
+`~/.cache/jaxadapt/jax`. A `JAX_COMPILATION_CACHE_DIR` of the user's own wins over
+all of these (jax reads it itself).
+Off: `JAXADAPT_CACHE=0` (or `off`, `false`, `no`) in the environment, or
+`jaxadapt --no-cache ...`. The directory may be deleted at any time; where the `filelock`
+package is installed it is capped at `MAX_BYTES` (least recently used entries go
+first), otherwise it grows (fig5.toml's programs take about 1 MB).
+
+Every program is cached, however fast it compiled (`min_compile_time_secs = 0`):
+a start-up is many small programs, each of which costs more to compile than to
+load. The cache key is jax's own (the program, the jax/jaxlib version, the
+compile options and the device), so a change of code or version simply misses.
+"""
+
+import contextlib
+import os
+from pathlib import Path
+
+ENV_SWITCH = "JAXADAPT_CACHE"
+ENV_DIR = "JAXADAPT_CACHE_DIR"
+OFF = ("0", "off", "false", "no")
+#: the cache directory is kept below this size (bytes)
+MAX_BYTES = 2 * 1024**3
+
+
+def default_dir() -> Path:
+    """The cache directory used when `JAXADAPT_CACHE_DIR` is not set."""
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "jaxadapt" / "jax"
+
+
+def cache_dir() -> Path | None:
+    """The directory `enable_cache` would use, or None when the cache is switched off."""
+    if os.environ.get(ENV_SWITCH, "").strip().lower() in OFF:
+        return None
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
+    return Path(os.environ[ENV_DIR]).expanduser() if os.environ.get(ENV_DIR) else default_dir()
+
+
+def enable_cache(enabled: bool = True) -> Path | None:
+    """Switch on JAX's persistent compilation cache (before anything compiles).
+    Returns the directory, or None when it is off (`enabled=False`, `JAXADAPT_CACHE=0`)
+    or the directory cannot be created (then everything still works, uncached)."""
+    import jax
+
+    path = cache_dir() if enabled else None
+    if path is None:
+        return None
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)  # no size floor: small programs too
+    try:  # jax's size cap (least recently used out) needs the filelock package
+        import filelock  # noqa: F401
+
+        jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
+    except ImportError:
+        pass
+    return path
+
+
+@contextlib.contextmanager
+def cacheable_checks():
+    """Trace with equinox's run-time checks (`eqx.error_if`) turned into NaNs instead
+    of host callbacks, so that the compiled program can be stored in the cache.
+
+    JAX does not store programs with host callbacks, and diffrax checks its save
+    times with `error_if` (a host callback whenever they are traced). Only for
+    programs whose inputs are validated beforehand (a scenario's save grid is
+    increasing and inside [t0, t1] by construction): a failed check then gives
+    NaNs rather than an exception. Uses equinox's `EQX_ON_ERROR` setting (read at
+    trace time from `equinox._errors`); without it, this does nothing."""
+    try:
+        from equinox import _errors
+    except ImportError:  # pragma: no cover - another equinox layout: no caching of such programs
+        _errors = None
+    if _errors is None or getattr(_errors, "EQX_ON_ERROR", None) != "raise":
+        yield  # the user chose another setting (EQX_ON_ERROR=...): keep it
+        return
+    _errors.EQX_ON_ERROR = "nan"
+    try:
+        yield
+    finally:
+        _errors.EQX_ON_ERROR = "raise"

@@ -1,0 +1,505 @@
+"""The batch engine: many closed loops integrated as one batch-last state.
+
+Every step of the solver (the stages of `ClosedLoop.vector_field`, the error norm,
+the step-size rule, the divergence test) and every fold of a saved time into a
+rollout's reductions is evaluated in the unrolled batch-last layout of
+`jaxadapt.unroll` (arithmetic on `(lanes,)` rows). The equations are those of the
+one vector field; this module only decides the order in which they run.
+
+- `simulate_batch`: per-rollout adaptive (or fixed) steps, finished lanes refilled
+  from a queue, and streaming reductions at the solver's dense output on a save grid
+  (a `Reducer`, e.g. `jaxadapt.metrics.SummaryReducer`: a sweep's whole row). Forward
+  only: a `lax.while_loop`.
+- `simulate_lockstep`: fixed steps, every rollout on the same time grid, the save
+  grid on the step grid; a `lax.scan` with a checkpoint per saved time, so reverse
+  mode (`jax.grad`) runs through it. This is what tuning differentiates.
+
+Both follow `jaxadapt.simulate`: its solvers' tableaux and interpolants, diffrax's
+`PIDController` rule (I-control, safety 0.9, factors 0.2-10, RMS norm), Hairer's
+initial step, and `diverged` as the terminating event, so that they agree with
+`jax.vmap(simulate)` to the integrator's tolerance.
+"""
+
+import abc
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from ._types import Array, Float, Int
+from .closed_loop import ClosedLoop
+from .simulate import DIVERGED, MAX_STEPS, OK, SOLVERS, Integrator, diverged
+from .unroll import batch_last, batch_last_vjp, is_concrete
+
+#: iterations between refills of finished lanes in `simulate_batch`
+REFILL = 8
+#: how `simulate_lockstep` evaluates the per-rollout pieces
+LAYOUTS = ("unrolled", "vmap")
+
+
+def batch_vmap(fn: Callable, in_batched, n: int) -> Callable:
+    """`fn` vmapped over a trailing batch axis (the plain form of `batch_last`)."""
+
+    def batched_fn(*args):
+        flags = jax.tree_util.tree_broadcast(tuple(in_batched), args)
+        axes = jax.tree_util.tree_map(lambda b: -1 if b else None, flags)
+        return jax.vmap(fn, in_axes=axes, out_axes=-1, axis_size=n)(*args)
+
+    return batched_fn
+
+
+class AbstractReducer(eqx.Module):
+    """Streaming reductions of a rollout over its saved times (per rollout; the
+    engine batches them). Array leaves are design constants shared by the batch.
+    An accumulator has a field `count`: the saved times folded so far."""
+
+    @abc.abstractmethod
+    def start(self, loop: ClosedLoop, t, state) -> Any:
+        """The accumulator after the first saved time, `t = ts[0]`."""
+
+    @abc.abstractmethod
+    def update(self, loop: ClosedLoop, acc, t, state) -> Any:
+        """Fold the next saved time `t` (the state there) into `acc`."""
+
+    @abc.abstractmethod
+    def finish(self, loop: ClosedLoop, ts, acc, final, status, t_final, num_steps, truth=None) -> Any:
+        """The rollout's result from its accumulator and final state."""
+
+
+class BatchRollout(eqx.Module):
+    """A batch's final states (leading batch axis), as `simulate`'s `final`, `t_final`,
+    `status` and `num_steps` (attempted steps), and the reducer's accumulators
+    (None without a reducer)."""
+
+    final: Any
+    t_final: Float[Array, " N"]
+    status: Int[Array, " N"]
+    num_steps: Int[Array, " N"]
+    reduced: Any = None
+
+
+def _rms(tree):
+    leaves = jax.tree_util.tree_leaves(tree)
+    size = sum(x.size for x in leaves)
+    return jnp.sqrt(sum(jnp.sum(x**2) for x in leaves) / size)
+
+
+def _combine(y, h, coeffs, ks):
+    """y + h sum_j coeffs_j k_j over pytrees, skipping zero coefficients."""
+    terms = [(float(a), k) for a, k in zip(coeffs, ks) if float(a) != 0.0]
+    if not terms:
+        return y
+    return jax.tree_util.tree_map(lambda y_, *k_: y_ + h * sum(a * kk for (a, _), kk in zip(terms, k_)), y, *[k for _, k in terms])
+
+
+def _rk_step(f, tableau, t, h, y, k1):
+    """One explicit Runge-Kutta step of the tableau (diffrax's own Butcher tableaux):
+    (y1, error estimate, the stages f_i)."""
+    # fusion boundaries around every stage (its input and its output): without them
+    # XLA inlines each stage's arithmetic into every consumer and splits the rest
+    # into hundreds of small loops
+    barrier = lax.optimization_barrier
+    ks = [k1]
+    for a, c in zip(tableau.a_lower, tableau.c):
+        ks.append(barrier(f(t + float(c) * h, barrier(_combine(y, h, a, ks)))))
+    y1 = _combine(y, h, tableau.b_sol, ks)
+    err = _combine(jax.tree_util.tree_map(jnp.zeros_like, y), h, tableau.b_error, ks)
+    return y1, err, ks
+
+
+def _dense(solver, tprev, h, y0, y1, ks, t):
+    """The solver's own interpolant of a step (as diffrax's `SaveAt(ts=...)`) at t."""
+    k = jax.tree_util.tree_map(lambda *kk: h * jnp.stack(kk), *ks)
+    return solver.interpolation_cls(t0=tprev, t1=tprev + h, y0=y0, y1=y1, k=k).evaluate(t)
+
+
+class _Split:
+    """A batch's model (loop and reducer) split into known constants, shared traced
+    leaves and per-rollout leaves (moved batch-last), and rebuilt per rollout."""
+
+    def __init__(self, loop, reducer, loop_axes):
+        is_none = lambda x: x is None  # noqa: E731
+        model = (loop, reducer)
+        leaves, self.treedef = jax.tree_util.tree_flatten(model)
+        if loop_axes is None:
+            batched = [False] * len(leaves)
+        else:
+            axes = jax.tree_util.tree_broadcast((loop_axes, None), model, is_leaf=is_none)
+            batched = [a is not None for a in jax.tree_util.tree_leaves(axes, is_leaf=is_none)]
+        self.kinds = ["per" if b else ("const" if is_concrete(x) else "shared") for x, b in zip(leaves, batched)]
+        self.leaves = leaves
+        self.shared = [x for x, k in zip(leaves, self.kinds) if k == "shared"]
+        self.per = [jnp.moveaxis(x, 0, -1) for x, k in zip(leaves, self.kinds) if k == "per"]
+
+    def rebuild(self, shared, per):
+        s, p = iter(shared), iter(per)
+        picks = {"shared": lambda x: next(s), "per": lambda x: next(p), "const": lambda x: x}
+        return jax.tree_util.tree_unflatten(self.treedef, [picks[k](x) for x, k in zip(self.leaves, self.kinds)])
+
+    def flags(self, *rest):
+        return ([False] * len(self.shared), [True] * len(self.per), *rest)
+
+
+def _t1_floor(t1, dtype) -> float:
+    t = np.asarray(t1, dtype)
+    for _ in range(100):
+        t = np.nextafter(t, -np.inf)
+    return float(t)
+
+
+def simulate_batch(
+    loop: ClosedLoop,
+    state0,
+    t1: float,
+    integrator: Integrator | None = None,
+    *,
+    t0: float = 0.0,
+    loop_axes=0,
+    lanes: int | None = None,
+    reducer: AbstractReducer | None = None,
+    ts=None,
+    count=None,
+) -> BatchRollout:
+    """Integrate a batch of closed loops from t0 to t1 in the unrolled batch-last layout.
+
+    Up to `lanes` rollouts are integrated at once, as one state of shape `(..., lanes)`
+    per leaf. Steps are per rollout: each has its own t and h and stops on its own, and
+    a lane whose rollout has finished takes the next waiting rollout, so a slow rollout
+    does not hold up the others and a rollout's result does not depend on its batch.
+
+    With a `reducer`, every saved time `ts[j]` (a concrete grid from t0 to t1) inside
+    an accepted step is evaluated with the solver's interpolant, as `SaveAt(ts=ts)`
+    does, and folded into the rollout's accumulator; nothing per time is stored.
+    A step that the divergence test stops is the last: its saved times are folded
+    (as diffrax saves them) and later ones are not.
+
+    **Arguments:**
+    - `loop`, `state0`: a batch, as `jax.vmap(simulate)` would take them (leading
+      batch axis); `loop_axes` (0 or None per leaf, a prefix of `loop`) says which
+      loop leaves are batched. Unbatched leaves that are concrete (built outside
+      `jit`) become known constants of the unrolled step: their zeros are skipped.
+    - `t1`, `t0`: the interval (static floats); `integrator`: a `jaxadapt.Integrator`.
+    - `lanes`: how many rollouts run at once (default all); a few hundred keeps a
+      step's working set in the cache. Use a multiple of 8, so that every lane runs
+      the same vector code.
+    - `reducer`, `ts`: the streaming reductions and their save grid.
+    - `count`: only the first `count` rollouts are integrated (the rest is padding
+      that costs nothing; its outputs are zeros).
+
+    **Returns:** a `BatchRollout` (leading batch axis).
+    """
+    integrator = Integrator() if integrator is None else integrator
+    leaves0 = jax.tree_util.tree_leaves(state0)
+    n = leaves0[0].shape[0]
+    L = n if lanes is None else min(int(lanes), n)
+    dtype = leaves0[0].dtype
+    split = _Split(loop, reducer, loop_axes)
+    solver = SOLVERS[integrator.solver]()
+    tableau = solver.tableau
+    order = solver.order(None)
+    fsal = bool(tableau.fsal)
+    rtol, atol = integrator.rtol, integrator.atol
+    fixed = integrator.dt is not None
+    reducing = reducer is not None
+    if reducing:
+        ts = np.asarray(ts, dtype)
+        if ts.ndim != 1 or ts[0] != t0 or ts[-1] != t1 or np.any(np.diff(ts) <= 0):
+            raise ValueError("simulate_batch: ts must increase from t0 to t1")
+        ts_arr = jnp.asarray(ts)
+        T = ts.shape[0]
+
+    def field(loop_, t, y):
+        return loop_.vector_field(t, y, None)
+
+    # ---- per-rollout pieces, unrolled below
+    def first(shared_, per_, y):
+        """f(t0, y0), diffrax's initial step (Hairer's rule), the divergence test at t0
+        (as diffrax's event) and the reducer's first saved time."""
+        loop_, reducer_ = split.rebuild(shared_, per_)
+        f0 = field(loop_, t0, y)
+        fallen = diverged(loop_, y, integrator)
+        acc = reducer_.start(loop_, jnp.asarray(t0, dtype), y) if reducing else None
+        if fixed:
+            return f0, jnp.asarray(integrator.dt, dtype), fallen, acc
+        scale = jax.tree_util.tree_map(lambda x: atol + jnp.abs(x) * rtol, y)
+        div = lambda a: jax.tree_util.tree_map(jnp.divide, a, scale)  # noqa: E731
+        d0, d1 = _rms(div(y)), _rms(div(f0))
+        small = (d0 < 1e-5) | (d1 < 1e-5)
+        h0 = jnp.where(small, 1e-6, 0.01 * (d0 / jnp.where(small, 1.0, d1)))
+        f1 = field(loop_, t0 + h0, _combine(y, h0, [1.0], [f0]))
+        d2 = _rms(div(jax.tree_util.tree_map(jnp.subtract, f1, f0))) / h0
+        max_d = jnp.maximum(d1, d2)
+        h1 = jnp.where(max_d <= 1e-15, jnp.maximum(1e-6, h0 * 1e-3), (0.01 / max_d) ** (1 / order))
+        return f0, jnp.minimum(100 * h0, h1), fallen, acc
+
+    def attempt(shared_, per_, tprev, tnext, y, k1, running):
+        """One step attempt; members not `running` keep their values."""
+        loop_, _ = split.rebuild(shared_, per_)
+        h = tnext - tprev
+        if not fsal:
+            k1 = lax.optimization_barrier(field(loop_, tprev, y))
+        y1, err, ks = _rk_step(lambda t, x: field(loop_, t, x), tableau, tprev, h, y, k1)
+        if fixed:
+            keep = running
+            dt_next = h
+        else:
+            nan = jnp.any(jnp.stack([jnp.any(jnp.isnan(x)) for x in jax.tree_util.tree_leaves(y1)]))
+            y1c = jax.tree_util.tree_map(lambda a, b: jnp.where(nan, a, b), y, y1)
+            scaled = _rms(jax.tree_util.tree_map(
+                lambda e, a, b: e / (atol + jnp.maximum(jnp.abs(a), jnp.abs(b)) * rtol), err, y, y1c))
+            keep = (scaled < 1) & running
+            factor = jnp.clip(0.9 * (1 / scaled) ** (1 / order), jnp.where(keep, 1.0, 0.2), jnp.where(keep, 10.0, 0.9))
+            dt_next = h * factor
+        stop = keep & diverged(loop_, y1, integrator)
+        sel = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(keep, u, v), a, b)  # noqa: E731
+        step = (y1, ks) if reducing else None
+        return sel(y1, y), (sel(ks[-1], k1) if fsal else k1), keep, stop, dt_next, step
+
+    def fold(shared_, per_, tprev, tnext, y0, step, acc, t):
+        """Fold saved time t (inside the step from tprev to tnext) into acc."""
+        loop_, reducer_ = split.rebuild(shared_, per_)
+        y1, ks = step
+        return reducer_.update(loop_, acc, t, _dense(solver, tprev, tnext - tprev, y0, y1, ks, t))
+
+    # every per-rollout computation runs on rows of width L: the same vector code for
+    # every lane, whatever n (a rollout's bits do not depend on its batch)
+    by_lanes = n % L == 0 and n > L
+    first_bl = batch_last(first, split.flags(True), L if by_lanes else n)
+    attempt_bl = batch_last(attempt, split.flags(True, True, True, True, True), L)
+    fold_bl = batch_last(fold, split.flags(True, True, True, True, True, True), L) if reducing else None
+
+    y_all = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), state0)
+    if by_lanes:
+
+        def first_slice(k):
+            cut = lambda x: lax.dynamic_slice_in_dim(x, k * L, L, axis=x.ndim - 1)  # noqa: E731
+            return first_bl(split.shared, jax.tree_util.tree_map(cut, split.per), jax.tree_util.tree_map(cut, y_all))
+
+        parts = lax.map(first_slice, jnp.arange(n // L))
+        k1_all, h0_all, fallen_all, acc_all = jax.tree_util.tree_map(
+            lambda x: jnp.moveaxis(x, 0, -2).reshape(*x.shape[1:-1], n), parts)
+    else:
+        k1_all, h0_all, fallen_all, acc_all = first_bl(split.shared, split.per, y_all)
+    status_all = jnp.where(fallen_all, DIVERGED, -1).astype(jnp.int32)
+    t1_floor = _t1_floor(t1, dtype)
+    num = int(np.ceil((t1 - t0) / np.nextafter(np.asarray(integrator.dt, dtype), np.inf))) if fixed else 0
+    tnext_all = jnp.minimum(t0 + h0_all, t1)
+    sources = (split.per, y_all, k1_all, tnext_all, status_all, acc_all)
+    count = jnp.asarray(n if count is None else jnp.minimum(count, n), jnp.int32)
+
+    def take(idx):
+        return jax.tree_util.tree_map(lambda x: x[..., idx], sources)
+
+    def put(buffers, idx, values):
+        return jax.tree_util.tree_map(lambda b, v: b.at[..., idx].set(v, mode="drop"), buffers, values)
+
+    lanes_idx = jnp.arange(L)
+    active = lanes_idx < count
+    lane_per, lane_y, lane_k1, lane_tnext, lane_status, lane_acc = take(lanes_idx)
+    lane_status = jnp.where(active, lane_status, OK)
+    outputs = (y_all, jnp.zeros((n,), dtype), jnp.zeros((n,), jnp.int32), jnp.zeros((n,), jnp.int32), acc_all)
+    carry = (jnp.asarray(0), jnp.where(active, lanes_idx, -1), jnp.full((L,), t0, dtype), lane_tnext, lane_y, lane_k1,
+             lane_per, lane_status, jnp.zeros((L,), jnp.int32), lane_acc, jnp.minimum(L, count).astype(jnp.int32), outputs)  # fmt: skip
+
+    def fold_saves(acc, per_, tprev, tnext, y0, step, keep):
+        """Fold every saved time inside the accepted steps (a lane may have several)."""
+
+        def pending(a):
+            return keep & (a.count < T) & (ts_arr[jnp.minimum(a.count, T - 1)] <= tnext)
+
+        def body(a):
+            new = fold_bl(split.shared, per_, tprev, tnext, y0, step, a, ts_arr[jnp.minimum(a.count, T - 1)])
+            go = pending(a)
+            return jax.tree_util.tree_map(lambda u, v: jnp.where(go, u, v), new, a)
+
+        return lax.while_loop(lambda a: jnp.any(pending(a)), body, acc)
+
+    def body(c):
+        it, idx, tprev, tnext, y, k1, per_, status, steps, acc, next_src, outputs = c
+        running = status < 0
+        y_new, k1, keep, stop, dt_next, step = attempt_bl(split.shared, per_, tprev, tnext, y, k1, running)
+        if reducing:
+            acc = fold_saves(acc, per_, tprev, tnext, y, step, keep)
+        y = y_new
+        steps = steps + running
+        if fixed:
+            new_tprev = tnext
+            new_tnext = t0 + (t1 - t0) * ((steps + 1).astype(dtype) / num)
+            new_tnext = jnp.where(new_tnext > t1_floor, t1, new_tnext)
+        else:
+            new_tprev = jnp.minimum(jnp.where(keep, tnext, tprev), t1)
+            new_tnext = new_tprev + dt_next
+            new_tnext = jnp.where(new_tnext > t1_floor, jnp.where(keep, t1, new_tprev + 0.5 * (t1 - new_tprev)), new_tnext)
+        tprev = jnp.where(running, new_tprev, tprev)
+        tnext = jnp.where(running, new_tnext, tnext)
+        status = jnp.where(stop, DIVERGED, jnp.where(running & (tprev >= t1), OK, status))
+        status = jnp.where((status < 0) & (steps >= integrator.max_steps), MAX_STEPS, status)
+        done = (status >= 0) & (idx >= 0)
+
+        def refill(args):
+            idx, tprev, tnext, y, k1, per_, status, steps, acc, next_src, outputs = args
+            outputs = put(outputs, jnp.where(done, idx, n), (y, tprev, status, steps, acc))
+            new = next_src + jnp.cumsum(done) - 1
+            fresh = done & (new < count)
+            src_per, src_y, src_k1, src_tnext, src_status, src_acc = take(jnp.where(fresh, new, 0))
+            pick = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(fresh, u, v), a, b)  # noqa: E731
+            return (jnp.where(done, jnp.where(fresh, new, -1), idx), jnp.where(fresh, t0, tprev),
+                    jnp.where(fresh, src_tnext, tnext), pick(src_y, y), pick(src_k1, k1), pick(src_per, per_),
+                    jnp.where(fresh, src_status, status), jnp.where(fresh, 0, steps), pick(src_acc, acc),
+                    next_src + jnp.sum(fresh, dtype=jnp.int32), outputs)  # fmt: skip
+
+        args = (idx, tprev, tnext, y, k1, per_, status, steps, acc, next_src, outputs)
+        # refill every REFILL-th iteration: a finished lane idles a few attempts at most
+        return it + 1, *lax.cond((it % REFILL == 0) & jnp.any(done), refill, lambda a: a, args)
+
+    outputs = lax.while_loop(lambda c: jnp.any(c[1] >= 0), body, carry)[-1]
+    y_out, t_out, status_out, steps_out, acc_out = outputs
+    first_axis = lambda tree: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), tree)  # noqa: E731
+    return BatchRollout(first_axis(y_out), t_out, status_out, steps_out, first_axis(acc_out) if reducing else None)
+
+
+def simulate_lockstep(
+    loop: ClosedLoop,
+    state0,
+    ts,
+    integrator: Integrator,
+    reducer: AbstractReducer,
+    *,
+    loop_axes=0,
+    checkpoint: bool = False,
+    layout: str = "unrolled",
+) -> BatchRollout:
+    """Fixed steps of `integrator.dt` for the whole batch on one time grid, with the
+    save grid `ts` on the step grid (ts[j] = ts[0] + j k dt); differentiable in
+    reverse mode.
+
+    A `lax.scan` over the saved times, each an inner scan of k steps. Reverse mode
+    runs the unrolled VJP of each step (`jaxadapt.unroll.batch_last_vjp`) and stores
+    the batch's state at every step; with `checkpoint=True` it stores it at the saved
+    times only and recomputes the k steps in between (one more forward pass).
+
+    `layout="vmap"` evaluates the same per-rollout pieces with `jax.vmap` instead of
+    unrolled: several times slower to run, but it compiles in seconds where the
+    unrolled reverse mode takes minutes (tests use it; benchmarks/README.md). A rollout that the divergence test
+    stops is frozen from that step on (its state, and so its gradient, stays that
+    of the stop); its later saved times are not folded. A step whose result is not
+    finite is not taken: the rollout stops at the state before it.
+
+    **Returns:** a `BatchRollout` whose `reduced` holds the accumulators.
+    """
+    if integrator.dt is None:
+        raise ValueError("simulate_lockstep needs a fixed step: give the integrator a dt")
+    ts = np.asarray(ts, dtype=float)
+    dt = float(integrator.dt)
+    k = int(round((ts[1] - ts[0]) / dt)) if ts.shape[0] > 1 else 1
+    grid = ts[0] + dt * k * np.arange(ts.shape[0])
+    if k < 1 or not np.allclose(ts, grid, rtol=0, atol=1e-9 * max(1.0, abs(ts[-1]))):
+        raise ValueError(f"dt: the save grid must be a whole number of steps of dt = {dt:g} apart, from ts[0] on")
+    leaves0 = jax.tree_util.tree_leaves(state0)
+    n = leaves0[0].shape[0]
+    dtype = leaves0[0].dtype
+    split = _Split(loop, reducer, loop_axes)
+    tableau = SOLVERS[integrator.solver].tableau
+    fsal = bool(tableau.fsal)
+
+    def start(shared_, per_, y):
+        loop_, reducer_ = split.rebuild(shared_, per_)
+        return reducer_.start(loop_, jnp.asarray(ts[0], dtype), y), diverged(loop_, y, integrator)
+
+    def advance(shared_, per_, t, y, running):
+        """One step; a rollout not running, or whose step is not finite, keeps y."""
+        loop_, _ = split.rebuild(shared_, per_)
+        field = lambda t_, x: loop_.vector_field(t_, x, None)  # noqa: E731
+        y1, _, _ = _rk_step(field, tableau, t, jnp.asarray(dt, dtype), y, field(t, y))
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(y1)]))
+        take = running & finite
+        y_next = jax.tree_util.tree_map(lambda a, b: jnp.where(take, a, b), y1, y)
+        stop = running & (~finite | diverged(loop_, y_next, integrator))
+        return y_next, stop, take
+
+    def fold(shared_, per_, acc, t, y, use):
+        loop_, reducer_ = split.rebuild(shared_, per_)
+        new = reducer_.update(loop_, acc, t, y)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(use, a, b), new, acc)
+
+    del fsal  # the lockstep step recomputes k1: no carry between steps
+    # reverse mode runs each piece's own VJP, unrolled (`batch_last_vjp`)
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+    batched = batch_last_vjp if layout == "unrolled" else batch_vmap
+    start_bl = batched(start, split.flags(True), n)
+    advance_bl = batched(advance, split.flags(False, True, True), n)
+    fold_bl = batched(fold, split.flags(True, False, True, True), n)
+
+    y = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), state0)
+    acc, fallen = start_bl(split.shared, split.per, y)
+    running = ~fallen
+    t_final = jnp.full((n,), ts[0], dtype)
+    steps = jnp.zeros((n,), jnp.int32)
+
+    def interval(carry, j):
+        shared_, per_, y, acc, running, t_final, steps = carry
+
+        def one(c, i):
+            y, running, t_final, steps = c
+            t = ts[0] + (j * k + i).astype(dtype) * dt
+            y, stop, took = advance_bl(shared_, per_, t, y, running)
+            t_final = jnp.where(took, t + dt, t_final)
+            steps = steps + running
+            return (y, running & ~stop, t_final, steps), None
+
+        was_running = running
+        (y, running, t_final, steps), _ = lax.scan(one, (y, running, t_final, steps), jnp.arange(k))
+        # a rollout stopped inside this interval has its stop state at t_final < ts[j + 1]
+        use = was_running & (running | (t_final >= ts_j1(j)))
+        acc = fold_bl(shared_, per_, acc, ts_j1(j), y, use)
+        return (shared_, per_, y, acc, running, t_final, steps), None
+
+    ts_arr = jnp.asarray(ts, dtype)
+
+    def ts_j1(j):
+        return ts_arr[j + 1]
+
+    body = jax.checkpoint(interval) if checkpoint else interval
+    carry = (split.shared, split.per, y, acc, running, t_final, steps)
+    (_, _, y, acc, running, t_final, steps), _ = lax.scan(body, carry, jnp.arange(ts.shape[0] - 1))
+    status = jnp.where(fallen | ~running, DIVERGED, OK).astype(jnp.int32)
+    t_final = jnp.where(status == OK, ts[-1], t_final)
+    first_axis = lambda tree: jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), tree)  # noqa: E731
+    return BatchRollout(first_axis(y), t_final, status, steps, first_axis(acc))
+
+
+def plant_axes(loop: ClosedLoop):
+    """`loop_axes` with the plant's leaves batched (axis 0) and the rest shared."""
+    none = jax.tree_util.tree_map(lambda _: None, loop)
+    plant = jax.tree_util.tree_map(lambda _: 0, loop.plant)
+    return eqx.tree_at(lambda lp: lp.plant, none, plant, is_leaf=lambda x: x is None)
+
+
+def finish_batch(loop, rollout: BatchRollout, reducer, ts, *, loop_axes=0, truth=None, lanes=None) -> Any:
+    """`reducer.finish(loop, ts, acc, final, status, t_final, num_steps, truth)` per
+    rollout (vmapped, not unrolled: it runs once per rollout), `lanes` at a time."""
+    ts = jnp.asarray(ts)
+    is_none = lambda x: x is None  # noqa: E731
+    axes = jax.tree_util.tree_broadcast(loop_axes, loop, is_leaf=is_none)
+    loop_b, loop_s = eqx.partition(loop, jax.tree_util.tree_map(lambda a: a is not None, axes, is_leaf=is_none))
+    r = rollout
+    batched = (loop_b, r.reduced, r.final, r.status, r.t_final, r.num_steps, truth)
+
+    def some(args):
+        lb, acc, final, status, t_final, steps, tr = args
+
+        def one(lb_, acc_, final_, status_, t_final_, steps_, tr_):
+            return reducer.finish(eqx.combine(lb_, loop_s), ts, acc_, final_, status_, t_final_, steps_, tr_)
+
+        return jax.vmap(one)(lb, acc, final, status, t_final, steps, tr)
+
+    n = r.status.shape[0]
+    if lanes is None or n % lanes or n == lanes:
+        return some(batched)
+    parts = lax.map(some, jax.tree_util.tree_map(lambda x: x.reshape(n // lanes, lanes, *x.shape[1:]), batched))
+    return jax.tree_util.tree_map(lambda x: x.reshape(n, *x.shape[2:]), parts)

@@ -1,0 +1,148 @@
+"""Output files: atomic writes, npz files at exactly the path named, and checks of
+output paths before any work starts.
+
+`check_file` and `check_dir` raise `OutputError` (a `ScenarioError`, so the
+command line reports it as `jaxadapt: error: ...` with exit 2) naming the
+option, e.g. `--out: /tmp/x is a directory, not a file`.
+"""
+
+import hashlib
+import io
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .scenario import ScenarioError
+
+
+class OutputError(ScenarioError):
+    """An output path cannot be written; the message names the option."""
+
+
+def _tmp_prefix(path: Path) -> str:
+    return f".{path.name}."
+
+
+def atomic_write(path, write):
+    """Call `write(tmp_path)` then rename onto `path`: a reader never sees half a file,
+    and the temporary file is removed on any failure (including in the rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # the real suffix last, so that writers that infer a format from it (savefig) work
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=_tmp_prefix(path), suffix=path.suffix)
+    os.close(fd)
+    stray = Path(tmp + ".npz")  # where np.savez(tmp) would write: the data-loss bug of issue 9
+    try:
+        write(tmp)
+        if stray.exists():
+            raise RuntimeError(f"writing {path} went to {stray}: np.savez appends .npz (use files.write_npz)")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except OSError as e:  # name the file meant, not the temporary one
+        Path(tmp).unlink(missing_ok=True)
+        stray.unlink(missing_ok=True)
+        raise OSError(e.errno, e.strerror or str(e), str(path)) from e
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        stray.unlink(missing_ok=True)
+        raise
+
+
+def npz_bytes(arrays: dict) -> bytes:
+    """The bytes of an .npz file holding `arrays`."""
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def write_bytes(path, data: bytes) -> str:
+    """Write `data` atomically to exactly `path`; returns its sha256 (hex)."""
+    atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
+    return hashlib.sha256(data).hexdigest()
+
+
+def write_npz(path, arrays: dict) -> str:
+    """An .npz file at exactly `path`, whatever its suffix (`np.savez` given a name
+    would append ".npz"); written atomically. Returns its sha256."""
+    return write_bytes(path, npz_bytes(arrays))
+
+
+def sha256_file(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def remove_stale_temporaries(folder, pattern: str) -> list[Path]:
+    """Delete what a killed `atomic_write` left in `folder`: hidden files
+    `.NAME.XXXX...` matching `pattern` (e.g. ".*.npz.*")."""
+    folder = Path(folder)
+    gone = []
+    if folder.is_dir():
+        for p in folder.glob(pattern):
+            if p.is_file():
+                p.unlink(missing_ok=True)
+                gone.append(p)
+    return gone
+
+
+def _writable(folder: Path, option: str, shown: Path) -> None:
+    """Refuse unless a file can be created in the existing folder `folder`."""
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".jaxadapt-probe.", suffix=".tmp")
+    except OSError as e:
+        reason = "read-only file system" if e.errno == 30 else (e.strerror or str(e))
+        raise OutputError(f"{option}: cannot write to {shown} ({reason} in {folder})") from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def _existing_ancestor(path: Path) -> Path:
+    p = path.absolute()
+    while not p.exists():
+        p = p.parent
+    return p
+
+
+def _check_parent(path: Path, option: str) -> None:
+    anc = _existing_ancestor(path.parent)
+    if not anc.is_dir():
+        raise OutputError(f"{option}: cannot create {path}: {anc} is a file, not a directory")
+    _writable(anc, option, path)
+
+
+def check_file(path, option: str = "--out") -> Path:
+    """Refuse an output file path that is a directory or cannot be written."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{option}: {path} is a directory, not a file; name the file to write")
+    if path.exists() and not path.is_file():
+        raise OutputError(f"{option}: {path} exists and is not a regular file")
+    _check_parent(path, option)
+    return path
+
+
+def check_dir(path, option: str = "--out", files=(), dirs=()) -> Path:
+    """Refuse an output folder that is a file or cannot be written; inside it, the
+    `files` it will hold must not be folders and the `dirs` must not be files."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{option}: {path} is a file, not a directory; name a folder")
+    if path.is_dir():
+        _writable(path, option, path)
+    else:
+        _check_parent(path, option)
+    for name in files:
+        if (path / name).is_dir():
+            raise OutputError(f"{option}: {path / name} is a directory, but {name} is a file this command writes")
+    for name in dirs:
+        p = path / name
+        if p.exists() and not p.is_dir():
+            raise OutputError(f"{option}: {p} is a file, but {name} is a folder this command writes")
+        if p.is_dir():
+            _writable(p, option, p)
+    return path

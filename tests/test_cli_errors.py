@@ -1,0 +1,214 @@
+"""The command line never shows a traceback (issue 9). Every bad input is one row
+of `CASES`: the files it starts from, the command, the exit code and the words
+the one-line message must hold. Output paths are checked before any work."""
+
+import os
+import subprocess
+import sys
+from argparse import Namespace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxadapt import cli
+
+ROOT = Path(__file__).resolve().parents[1]
+FIG5 = (ROOT / "jaxadapt" / "scenarios" / "fig5.toml").as_posix()
+
+TINY = "[plant]\nq0 = [0.5, -0.3]\n[simulation]\nt1 = 0.5\nsave_dt = 0.05\n"
+SWEEP = f'[sweep]\nbase = "{FIG5}"\nn = 2\nlanes = 2\n[sample]\npercent = 10\n[scenario.simulation]\nt1 = 0.5\n'
+TUNE = (f'[problem]\nbase = "{FIG5}"\n[batch]\nsize = 2\nseed = 5\n[objective]\nt1 = 0.5\n'
+        '[optimizer]\niterations = 1\n[validate]\nsize = 2\nchunk = 2\nseed = 6\n')
+FILES = {"s.toml": TINY, "sweep.toml": SWEEP, "tune.toml": TUNE}
+
+#: (case, extra files (a name ending in "/" is a folder), command, exit code, words in the message)
+CASES = [
+    # ---- bad files (every kind of bad value: test_validation.py, test_fuzz.py)
+    ("a field out of range", {"bad.toml": "[controller]\nK0 = -1.0\n"}, "simulate bad.toml --out r.npz", 2,
+     ["[controller] K0", "must be positive"]),
+    ("scenario missing", {}, "simulate missing.toml --out r.npz", 2, ["missing.toml", "no such file"]),
+    ("scenario not TOML", {"bad.toml": "[controller\nK0 = 1"}, "simulate bad.toml --out r.npz", 2, ["not valid TOML"]),
+    # ---- output paths, checked before any work (issue 9, 2)
+    ("--out names a directory", {"outdir/": None}, "simulate s.toml --out outdir", 2, ["--out", "outdir", "is a directory"]),
+    ("--out inside a file", {"afile": "x"}, "simulate s.toml --out afile/run.npz", 2, ["--out", "afile", "is a file"]),
+    ("--out not writable", {}, "simulate s.toml --out /sys/jaxadapt-test/run.npz", 2, ["--out", "cannot write"]),
+    ("--plots names a file", {"p.png": "x"}, "simulate s.toml --out r.npz --plots p.png", 2, ["--plots", "is a file"]),
+    ("--plots holds a folder named like a plot", {"p/angles.png/": None}, "simulate s.toml --out r.npz --plots p", 2,
+     ["--plots", "angles.png", "is a directory"]),
+    ("reproduce --out is a file", {"afile": "x"}, "reproduce --out afile", 2, ["--out", "is a file"]),
+    ("reproduce: a figure's name is a folder", {"rep/fig4_angles.png/": None}, "reproduce --out rep", 2,
+     ["fig4_angles.png", "is a directory"]),
+    ("sweep --out is a file", {"afile": "x"}, "sweep sweep.toml --out afile", 2, ["--out", "is a file"]),
+    ("sweep: chunks is a file", {"o/chunks": "x"}, "sweep sweep.toml --out o", 2, ["chunks", "is a file"]),
+    ("tune --out is a file", {"afile": "x"}, "tune tune.toml --out afile", 2, ["--out", "is a file"]),
+    # ---- other inputs (issue 9, 3)
+    ("scenario is a directory", {"adir/": None}, "simulate adir --out r.npz", 2, ["adir", "is a directory"]),
+    ("sweep file is a directory", {"adir/": None}, "sweep adir --out o", 2, ["adir", "is a directory"]),
+    ("save grid beyond the memory limit", {"big.toml": "[simulation]\nt1 = 1e6\n"}, "simulate big.toml --out r.npz", 2,
+     ["[simulation] t1, save_dt", "GB", "half this machine's memory", "--memory-limit"]),
+    ("t1 = 1e308, save_dt = 1e-300", {"inf.toml": "[simulation]\nt1 = 1e308\nsave_dt = 1e-300\n"},
+     "simulate inf.toml --out r.npz", 2, ["[simulation] t1", "absurdly large"]),
+    ("save grid overflows", {"inf.toml": "[simulation]\nt1 = 1e12\nsave_dt = 1e-12\n"}, "simulate inf.toml --out r.npz",
+     2, ["[simulation] t1, save_dt", "not a usable grid"]),
+    ("--memory-limit lowered", {}, "--memory-limit 1e-6 simulate s.toml --out r.npz", 2,
+     ["[simulation] t1, save_dt", "set by --memory-limit"]),
+    ("--memory-limit after the command", {}, "simulate s.toml --out r.npz --memory-limit 1e-6", 2, ["set by --memory-limit"]),
+    ("--memory-limit negative", {}, "--memory-limit -1 simulate s.toml --out r.npz", 2, ["--memory-limit", "positive"]),
+    ("sweep trajectories beyond the memory limit", {"traj.toml": SWEEP.replace("lanes = 2", "lanes = 2\ntrajectories = 2\n"
+     "trajectory_dt = 1e-9")}, "sweep traj.toml --out o", 2, ["[sweep] trajectories, trajectory_dt", "GB"]),
+    ("sweep seed beyond 32 bits", {"seed.toml": SWEEP.replace("n = 2", "n = 2\nseed = 1e10")}, "sweep seed.toml --out o", 2,
+     ["[sweep] seed", "below"]),
+    ("tune batch beyond the memory limit", {"bigtune.toml": TUNE + "[integrator]\nmax_steps = 2000000000\n"},
+     "tune bigtune.toml --out t", 2, ["[batch] size, [integrator] max_steps", "GB"]),
+    ("--devices -1", {}, "sweep sweep.toml --out o --devices -1", 2, ["--devices", "positive integer", "-1"]),
+    ("--devices 0", {}, "sweep sweep.toml --out o --devices 0", 2, ["--devices", "positive integer", "0"]),
+    ("--devices above the cores", {}, "sweep sweep.toml --out o --devices 4096", 2, ["--devices", "4096", "more than"]),
+    # ---- damaged or foreign outputs (issue 9, 4)
+    ("tune into a folder holding a checkpoint", {"t/checkpoint.npz": "x"}, "tune tune.toml --out t", 2,
+     ["checkpoint.npz", "--resume"]),
+    ("sweep resume with a damaged manifest", {"o/manifest.json": '{"format": 2, "se'}, "sweep sweep.toml --out o --resume",
+     2, ["manifest.json", "damaged"]),
+]
+
+
+def _setup(tmp_path, extra):
+    for name, text in {**FILES, **extra}.items():
+        path = tmp_path / name
+        if name.endswith("/"):
+            path.mkdir(parents=True)
+        else:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text)
+
+
+def _hidden(tmp_path):
+    return sorted(p for p in tmp_path.rglob(".*") if p.is_file())
+
+
+def _snapshot(tmp_path):
+    return sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*"))
+
+
+@pytest.mark.parametrize("case, extra, command, code, words", CASES, ids=[c[0] for c in CASES])
+def test_bad_input(case, extra, command, code, words, tmp_path, monkeypatch, capsys):
+    _setup(tmp_path, extra)
+    monkeypatch.chdir(tmp_path)
+    before = _snapshot(tmp_path)
+    assert cli.main(command.split()) == code
+    out, err = capsys.readouterr()
+    assert "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxadapt: error: "), err
+    for word in words:
+        assert word in lines[0], f"{word!r} not in {lines[0]!r}"
+    assert "simulating" not in out and "tuning" not in out  # refused before any work
+    assert _snapshot(tmp_path) == before  # nothing written, no temporary file left
+
+
+def test_read_only_file_system(tmp_path, monkeypatch, capsys):
+    """A real read-only mount (where this test may mount one: as root on Linux)."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(ro)], capture_output=True).returncode:
+        pytest.skip("cannot mount a read-only tmpfs here")
+    try:
+        _setup(tmp_path, {})
+        monkeypatch.chdir(tmp_path)
+        for command in ("simulate s.toml --out ro/r.npz", "simulate s.toml --out r.npz --plots ro/plots",
+                        "reproduce --out ro/rep", "sweep sweep.toml --out ro/o", "tune tune.toml --out ro/t"):
+            assert cli.main(command.split()) == 2, command
+            err = capsys.readouterr().err
+            assert "read-only file system" in err and err.startswith("jaxadapt: error: --"), err
+    finally:
+        subprocess.run(["umount", str(ro)], check=True)
+
+
+@pytest.mark.parametrize("name", ["plainname", "run.data", "run.npz"])
+def test_out_is_exactly_the_path_named(name, tmp_path, monkeypatch, capsys):
+    """Whatever its suffix (issue 9, 1: np.savez appended .npz to the temporary name)."""
+    _setup(tmp_path, {})
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["simulate", "s.toml", "--out", name]) == 0
+    assert f"wrote {name}" in capsys.readouterr().out
+    with np.load(tmp_path / name) as run:
+        assert run["t"].shape == (11,) and run["y"].shape == (11, 2) and str(run["status"]) == "ok"
+        np.testing.assert_allclose(run["y"][0], [0.5, -0.3])
+    assert _hidden(tmp_path) == [] and not list(tmp_path.glob("*.npz.npz"))
+
+
+def test_failed_write_leaves_no_temporary_and_keeps_the_old_file(tmp_path, monkeypatch, capsys):
+    """A write that fails half-way (disk full) is a known failure: exit 1, one line,
+    no temporary file, and the previous output untouched."""
+    _setup(tmp_path, {"r.npz": "the previous good output"})
+    monkeypatch.chdir(tmp_path)
+    real = Path.write_bytes
+
+    def disk_full(self, data):
+        real(self, data[: len(data) // 2])
+        raise OSError(28, "No space left on device", str(self))
+
+    monkeypatch.setattr(Path, "write_bytes", disk_full)
+    assert cli.main(["simulate", "s.toml", "--out", "r.npz"]) == 1
+    err = capsys.readouterr().err
+    assert err == "jaxadapt: error: simulate: r.npz: No space left on device\n"
+    assert (tmp_path / "r.npz").read_text() == "the previous good output"
+    assert _hidden(tmp_path) == []
+
+
+def test_unexpected_error_is_one_line_and_debug_shows_the_traceback(tmp_path, monkeypatch, capsys):
+    _setup(tmp_path, {})
+    monkeypatch.chdir(tmp_path)
+
+    def broken(scenario):
+        raise ValueError("something inside\nbroke")
+
+    monkeypatch.setattr("jaxadapt.run.run", broken)
+    assert cli.main(["simulate", "s.toml", "--out", "r.npz"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert "simulate failed in jaxadapt.cli._simulate: ValueError: something inside broke" in err and "--debug" in err
+    with pytest.raises(ValueError, match="something inside"):
+        cli.main(["--debug", "simulate", "s.toml", "--out", "r.npz"])
+    with pytest.raises(ValueError, match="something inside"):
+        cli.main(["simulate", "s.toml", "--out", "r.npz", "--debug"])
+    assert not (tmp_path / "r.npz").exists()
+
+
+def test_no_traceback_in_a_real_process(tmp_path):
+    """The same as `test_bad_input`, through the installed entry point's module."""
+    _setup(tmp_path, {"adir/": None})
+    for args, words in ((["simulate", "adir", "--out", "r.npz"], "is a directory"),
+                        (["sweep", "sweep.toml", "--out", "o", "--devices", "-1"], "--devices")):
+        p = subprocess.run([sys.executable, "-m", "jaxadapt.cli", *args], capture_output=True, text=True, cwd=tmp_path)
+        assert p.returncode == 2 and words in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_sweep_and_tune_use_every_core_by_default(monkeypatch):
+    """Without --devices the host device count is the core count (issue 8, 3); a
+    count the user set in XLA_FLAGS is kept; --devices N sets N."""
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    for command in ("sweep", "tune"):
+        assert cli._host_devices(Namespace(command=command, devices=None)) is None
+        assert os.environ["XLA_FLAGS"] == f"--xla_force_host_platform_device_count={os.cpu_count()}"
+        monkeypatch.delenv("XLA_FLAGS")
+    assert cli._host_devices(Namespace(command="simulate")) is None and "XLA_FLAGS" not in os.environ
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+    cli._host_devices(Namespace(command="sweep", devices=None))
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=1"
+    cli._host_devices(Namespace(command="sweep", devices=1))
+    assert os.environ["XLA_FLAGS"].endswith(" --xla_force_host_platform_device_count=1")
+    code = ("import sys; from jaxadapt import cli; a = cli._parser().parse_args(['sweep', 'x', '--out', 'y']); "
+            "cli._host_devices(a); import jax; print(len(jax.devices()))")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**env, "JAX_PLATFORMS": "cpu"})
+    assert p.stdout.strip() == str(os.cpu_count()), p.stderr
+
+
+def test_atomic_write_refuses_the_savez_pitfall(tmp_path):
+    """np.savez(name) writes name + ".npz": atomic_write notices instead of renaming an empty file."""
+    from jaxadapt.files import atomic_write
+
+    with pytest.raises(RuntimeError, match="np.savez appends"):
+        atomic_write(tmp_path / "plainname", lambda tmp: np.savez(tmp, x=np.zeros(3)))
+    assert list(tmp_path.iterdir()) == []
