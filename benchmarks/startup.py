@@ -28,6 +28,7 @@ import argparse
 import json
 import os
 import platform
+import resource
 import subprocess
 import sys
 import tempfile
@@ -48,7 +49,7 @@ EVENTS = {
 
 def child(scenario: str, out: str) -> None:
     """Run `jaxadapt simulate` in this process, timing its phases (the last stdout line is JSON)."""
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     import jax
     import jax.monitoring
 
@@ -56,7 +57,7 @@ def child(scenario: str, out: str) -> None:
     import jaxadapt.run as run_mod
     import jaxadapt.scenario as scenario_mod
 
-    t_imported = time.perf_counter()
+    t_imported, c_imported = time.perf_counter(), time.process_time()
     current = ["rest"]
     events = {phase: {name: 0.0 for name in EVENTS.values()} | {"programs": 0} for phase in PHASES}
     cache_hits = {"hits": 0, "misses": 0}
@@ -77,15 +78,17 @@ def child(scenario: str, out: str) -> None:
     jax.monitoring.register_event_duration_secs_listener(on_duration)
     jax.monitoring.register_event_listener(on_event)
     wall = dict.fromkeys(PHASES, 0.0)
+    cpu = dict.fromkeys(PHASES, 0.0)
 
     def timed(phase, fn):
         def wrapper(*args, **kwargs):
             previous, current[0] = current[0], phase
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             try:
                 return fn(*args, **kwargs)
             finally:
                 wall[phase] += time.perf_counter() - t0
+                cpu[phase] += time.process_time() - c0
                 current[0] = previous
 
         return wrapper
@@ -93,22 +96,26 @@ def child(scenario: str, out: str) -> None:
     scenario_mod.load = timed("load", scenario_mod.load)
     run_mod.run = timed("solve", run_mod.run)
     run_mod.save_npz = timed("write", run_mod.save_npz)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     code = cli.main(["simulate", scenario, "--out", out])
-    t_end = time.perf_counter()
-    wall["import"] = t_imported - t_start
+    t_end, c_end = time.perf_counter(), time.process_time()
+    wall["import"], cpu["import"] = t_imported - t_start, c_imported - c_start
     wall["rest"] = (t_end - t0) - wall["load"] - wall["solve"] - wall["write"]
-    print(json.dumps({"code": code, "total": t_end - t_start, "wall": wall, "events": events, "cache": cache_hits,
-                      "jax": jax.__version__}))
+    cpu["rest"] = (c_end - c0) - cpu["load"] - cpu["solve"] - cpu["write"]
+    print(json.dumps({"code": code, "total": t_end - t_start, "total_cpu": c_end - c_start, "wall": wall, "cpu": cpu,
+                      "events": events, "cache": cache_hits, "jax": jax.__version__}))
 
 
 def _run(cmd, env):
+    """(wall seconds, CPU seconds of the child: user + system, all threads, process)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     p = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode not in (0, 3):
         sys.exit(f"{' '.join(map(str, cmd))} failed ({p.returncode}):\n{p.stdout}\n{p.stderr}")
-    return wall, p
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), p
 
 
 def _cache_size(path: Path) -> tuple[int, int]:
@@ -125,13 +132,16 @@ def measure(scenario: Path, plain: bool) -> dict:
         if plain:
             env["JAXADAPT_CACHE_DIR"] = str(tmp / "cache-plain")
             cmd = [sys.executable, "-m", "jaxadapt.cli", "simulate", str(scenario), "--out", str(tmp / "x.npz")]
-            out["plain"] = {k: _run(cmd, env)[0] for k in ("first", "second")}
+            out["plain"] = {}
+            for k in ("first", "second"):
+                out["plain"][k], out["plain"][k + "_cpu"], _ = _run(cmd, env)
             out["plain"]["cache_files"], out["plain"]["cache_bytes"] = _cache_size(tmp / "cache-plain")
         env["JAXADAPT_CACHE_DIR"] = str(tmp / "cache-instrumented")
         cmd = [sys.executable, __file__, "--child", str(scenario), str(tmp / "y.npz")]
         for k in ("first", "second"):
-            _, p = _run(cmd, env)
+            wall, cpu, p = _run(cmd, env)
             out[k] = json.loads(p.stdout.strip().splitlines()[-1])
+            out[k]["outside_wall"], out[k]["outside_cpu"] = wall, cpu
         out["cache_files"], out["cache_bytes"] = _cache_size(tmp / "cache-instrumented")
     return out
 
@@ -140,28 +150,32 @@ def _best(runs: list[dict]) -> dict:
     """Per kind of run (first, second), the repeat with the smallest total."""
     best = {k: min((r[k] for r in runs), key=lambda x: x["total"]) for k in ("first", "second")}
     if "plain" in runs[0]:
-        best["plain"] = {k: min(r["plain"][k] for r in runs) for k in ("first", "second")}
+        best["plain"] = {k: min(r["plain"][k] for r in runs) for k in ("first", "second", "first_cpu", "second_cpu")}
         best["plain"]["cache_bytes"] = runs[-1]["plain"]["cache_bytes"]
     best["cache_files"], best["cache_bytes"] = runs[-1]["cache_files"], runs[-1]["cache_bytes"]
     return best
 
 
 def table(best: dict) -> str:
-    lines = ["| phase | first run (s) | second run (s) | programs compiled / loaded (first, second) |",
+    f, s = best["first"], best["second"]
+    lines = ["| phase | first run: wall (CPU) s | second run: wall (CPU) s | programs compiled or loaded (first, second) |",
              "|---|---|---|---|"]
     for phase in PHASES:
-        f, s = best["first"], best["second"]
         progs = f"{f['events'][phase]['programs']}, {s['events'][phase]['programs']}"
-        lines.append(f"| {phase} | {f['wall'][phase]:.2f} | {s['wall'][phase]:.2f} | {progs} |")
+        lines.append(f"| {phase} | {f['wall'][phase]:.2f} ({f['cpu'][phase]:.2f}) | "
+                     f"{s['wall'][phase]:.2f} ({s['cpu'][phase]:.2f}) | {progs} |")
         if phase in ("load", "solve"):
             for name in EVENTS.values():
                 lines.append(f"| &nbsp;&nbsp;{phase}: {name} | {f['events'][phase][name]:.2f} | "
                              f"{s['events'][phase][name]:.2f} | |")
-    lines.append(f"| **total (in-process, from interpreter start)** | **{best['first']['total']:.2f}** | "
-                 f"**{best['second']['total']:.2f}** | |")
+    lines.append(f"| **in-process total (after interpreter start)** | **{f['total']:.2f}** ({f['total_cpu']:.2f}) | "
+                 f"**{s['total']:.2f}** ({s['total_cpu']:.2f}) | |")
+    lines.append(f"| the same process, timed from outside | {f['outside_wall']:.2f} ({f['outside_cpu']:.2f}) | "
+                 f"{s['outside_wall']:.2f} ({s['outside_cpu']:.2f}) | |")
     if "plain" in best:
-        lines.append(f"| **`jaxadapt simulate` wall, from outside** | **{best['plain']['first']:.2f}** | "
-                     f"**{best['plain']['second']:.2f}** | |")
+        p = best["plain"]
+        lines.append(f"| **`python -m jaxadapt.cli simulate`, from outside** | **{p['first']:.2f}** "
+                     f"({p['first_cpu']:.2f}) | **{p['second']:.2f}** ({p['second_cpu']:.2f}) | |")
     lines.append(f"\ncache: {best['cache_files']} files, {best['cache_bytes'] / 1e6:.2f} MB; "
                  f"second run cache hits {best['second']['cache']['hits']}, misses {best['second']['cache']['misses']}")
     return "\n".join(lines)

@@ -109,6 +109,9 @@ def _parser() -> argparse.ArgumentParser:
         if name == "sweep":
             p.add_argument("--devices", type=int, default=None,
                            help="devices to shard over (default: all; on the CPU one per core)")
+            p.add_argument("--engine", choices=("unrolled", "diffrax"), default=None,
+                           help="the batch engine (default: the file's [sweep] engine, else \"unrolled\"); "
+                           "\"diffrax\" is the jax.vmap(simulate) reference path")
         p.set_defaults(func=lambda a, module=module: __import__(f"jaxadapt.{module}", fromlist=["main"]).main(a))
     return parser
 

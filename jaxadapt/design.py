@@ -11,6 +11,7 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._types import Array, Float, Scalar
 from .plants import TwoLinkArm
@@ -46,9 +47,9 @@ def place_observer_poles(A: Float[Array, "n n"], C: Float[Array, "m n"], poles) 
     many G0 that give the same spectrum when m > 1. Differentiable in `poles`.
     """
     starts = _blocks(C)  # C's structure must be concrete (it is the designer's choice), A and poles may be traced
-    n = jnp.shape(A)[0]
-    if jnp.shape(poles) != (n,):
-        raise ValueError(f"poles must have {n} entries, got shape {jnp.shape(poles)}")
+    n = np.shape(A)[0]
+    if np.shape(poles) != (n,):
+        raise ValueError(f"poles must have {n} entries, got shape {np.shape(poles)}")
     return _ackermann(A, poles, tuple(starts + [n]))
 
 

@@ -22,7 +22,7 @@ initial step, and `diverged` as the terminating event, so that they agree with
 
 import abc
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -68,6 +68,29 @@ class AbstractReducer(eqx.Module):
     @abc.abstractmethod
     def finish(self, loop: ClosedLoop, ts, acc, final, status, t_final, num_steps, truth=None) -> Any:
         """The rollout's result from its accumulator and final state."""
+
+
+class JointAccumulator(NamedTuple):
+    count: Int[Array, ""]
+    parts: tuple
+
+
+class Joint(AbstractReducer):
+    """Several reducers over the same saved times; `finish` gives a tuple."""
+
+    reducers: tuple
+
+    def start(self, loop, t, state) -> JointAccumulator:
+        parts = tuple(r.start(loop, t, state) for r in self.reducers)
+        return JointAccumulator(parts[0].count, parts)
+
+    def update(self, loop, acc, t, state) -> JointAccumulator:
+        parts = tuple(r.update(loop, a, t, state) for r, a in zip(self.reducers, acc.parts))
+        return JointAccumulator(parts[0].count, parts)
+
+    def finish(self, loop, ts, acc, final, status, t_final, num_steps, truth=None) -> tuple:
+        return tuple(r.finish(loop, ts, a, final, status, t_final, num_steps, truth)
+                     for r, a in zip(self.reducers, acc.parts))  # fmt: skip
 
 
 class BatchRollout(eqx.Module):
@@ -411,10 +434,15 @@ def simulate_lockstep(
         return reducer_.start(loop_, jnp.asarray(ts[0], dtype), y), diverged(loop_, y, integrator)
 
     def advance(shared_, per_, t, y, running):
-        """One step; a rollout not running, or whose step is not finite, keeps y."""
+        """One step; a rollout not running, or whose step is not finite, keeps y.
+
+        A stopped rollout is stepped from the zero state (and the result discarded):
+        its own state may be huge, and the discarded step's cotangent, 0 times an
+        overflow, would be NaN and poison the batch's gradient."""
         loop_, _ = split.rebuild(shared_, per_)
         field = lambda t_, x: loop_.vector_field(t_, x, None)  # noqa: E731
-        y1, _, _ = _rk_step(field, tableau, t, jnp.asarray(dt, dtype), y, field(t, y))
+        y_in = jax.tree_util.tree_map(lambda x: jnp.where(running, x, 0.0), y)
+        y1, _, _ = _rk_step(field, tableau, t, jnp.asarray(dt, dtype), y_in, field(t, y_in))
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(y1)]))
         take = running & finite
         y_next = jax.tree_util.tree_map(lambda a, b: jnp.where(take, a, b), y1, y)
@@ -423,7 +451,7 @@ def simulate_lockstep(
 
     def fold(shared_, per_, acc, t, y, use):
         loop_, reducer_ = split.rebuild(shared_, per_)
-        new = reducer_.update(loop_, acc, t, y)
+        new = reducer_.update(loop_, acc, t, jax.tree_util.tree_map(lambda x: jnp.where(use, x, 0.0), y))
         return jax.tree_util.tree_map(lambda a, b: jnp.where(use, a, b), new, acc)
 
     del fsal  # the lockstep step recomputes k1: no carry between steps

@@ -4,6 +4,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from ._types import Array, Float, Scalar
+from .design import safe_sqrt
 from .filters import FilterBank
 
 SWITCHES = ("hard", "continuous")
@@ -42,12 +43,13 @@ class AdaptiveRegulator(eqx.Module):
 
     def sigma(self, K: Float[Array, "m n"], y: Float[Array, " m"]) -> Scalar:
         """The switched sigma of (32)."""
-        k_norm = jnp.sqrt(jnp.sum(K**2))
+        # safe_sqrt: the same values, and a zero (not NaN) derivative at y = 0 or K = 0
+        k_norm = safe_sqrt(jnp.sum(K**2))
         if self.switch == "hard":
             on = (k_norm >= self.K0).astype(K.dtype)
         else:
             on = jnp.clip(k_norm / self.K0 - 1, 0.0, 1.0)
-        return self.sigma0 * jnp.sqrt(jnp.sum(y**2)) * on
+        return self.sigma0 * safe_sqrt(jnp.sum(y**2)) * on
 
     def derivatives(self, K, Y, x_hat, B_hat, y):
         """(K', Y') for the filter state Y of the bank."""

@@ -1,5 +1,6 @@
 """Running one scenario: integrate, summarise, save."""
 
+import diffrax
 import equinox as eqx
 import jax
 import numpy as np
@@ -16,7 +17,8 @@ from .simulate import Rollout, simulate, status_name
 @eqx.filter_jit
 def _solve(plant, design, initial, ts, integrator, truth):
     loop = make_loop(plant, design)
-    rollout = simulate(loop, initial_state(loop, initial), ts, integrator)
+    # never differentiated: ForwardMode's plain while loop traces faster than the checkpointed one (same arithmetic)
+    rollout = simulate(loop, initial_state(loop, initial), ts, integrator, adjoint=diffrax.ForwardMode())
     f = trace_fn(loop, design)
     trace = jax.vmap(f)(rollout.ts, rollout.states)
     r = rollout

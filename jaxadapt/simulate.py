@@ -123,6 +123,58 @@ def diverged(loop: ClosedLoop, state: ClosedLoopState, integrator: Integrator):
     return ~finite | big | fallen
 
 
+STOP_GRADIENT_MESSAGE = (
+    "jaxadapt.simulate: a nonzero gradient reached `t_final` or `final` of a rollout that was stopped early "
+    "(diverged or max_steps). The divergence event stops at the end of an accepted step and diffrax does not "
+    "differentiate where steps end, so this derivative would be silently wrong (docs/tuning.md, 'Reverse mode "
+    "and terminating events'). Differentiate only the saved states under `valid`, or mask the stopped rollouts "
+    "with jnp.where(status == 0, ..., 0), or wrap the use in jax.lax.stop_gradient."
+)
+
+
+@jax.custom_vjp
+def _refuse_stop_cotangent(stopped, t_final, final):
+    return t_final, final
+
+
+def _refuse_fwd(stopped, t_final, final):
+    return (t_final, final), stopped
+
+
+def _refuse_bwd(stopped, cotangents):
+    ct_t, ct_final = cotangents
+    used = [jnp.any(x != 0) for x in jax.tree_util.tree_leaves(cotangents) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    # on both: the cotangent of t_final alone is usually dropped (diffrax does not perturb it), and the check with it
+    ct_t, ct_final = eqx.error_if((ct_t, ct_final), stopped & jnp.any(jnp.stack(used)), STOP_GRADIENT_MESSAGE)
+    return None, ct_t, ct_final
+
+
+_refuse_stop_cotangent.defvjp(_refuse_fwd, _refuse_bwd)
+
+
+@jax.custom_jvp
+def _poison_stop_tangent(stopped, t_final, final):
+    return t_final, final
+
+
+@_poison_stop_tangent.defjvp
+def _poison_jvp(primals, tangents):
+    stopped, t_final, final = primals
+    _, dt, dfinal = tangents
+    poison = lambda x: jnp.where(stopped, jnp.nan, x)  # noqa: E731
+    return (t_final, final), jax.tree_util.tree_map(poison, (dt, dfinal))
+
+
+def guard_stop(adjoint, stopped, t_final, final):
+    """Identity on (t_final, final), but no derivative of them leaves a rollout that
+    stopped early: in reverse mode a nonzero cotangent reaching them raises
+    (`STOP_GRADIENT_MESSAGE`); in forward mode (`diffrax.ForwardMode`) their tangents
+    are NaN. Rollouts that ran to ts[-1] differentiate as usual."""
+    if isinstance(adjoint, diffrax.ForwardMode):
+        return _poison_stop_tangent(stopped, t_final, final)
+    return _refuse_stop_cotangent(stopped, t_final, final)
+
+
 def simulate(
     loop: ClosedLoop,
     state0: ClosedLoopState,
@@ -139,11 +191,15 @@ def simulate(
     2 max_steps). `saveat_fn(t, state, args)` saves a reduction instead of the
     whole state (sweeps use it to keep memory small).
 
-    Gradients: under `jit`, reverse mode with the default
-    `RecursiveCheckpointAdjoint()` was measured to return wrong gradients for
-    rollouts that the terminating event stops early. To differentiate such
-    rollouts pass `adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=integrator.max_steps)`,
-    as `jaxadapt.tune` does (docs/tuning.md); rollouts that run to ts[-1] are fine.
+    Gradients: the saved states of a rollout stopped early by the divergence event
+    (entries under `valid`) differentiate correctly with any adjoint, the default
+    `RecursiveCheckpointAdjoint()` included (`benchmarks/adjoint_event_repro.py`).
+    The stop itself does not: the event is boolean and stops at the end of an
+    accepted step, and diffrax does not differentiate where steps end, so the
+    derivative of `t_final` and `final` of such a rollout is wrong (zero through
+    t_final). `guard_stop` therefore refuses it: a nonzero cotangent reaching them
+    raises at run time (forward mode: NaN tangents). See docs/tuning.md,
+    "Reverse mode and terminating events".
     """
     ts = jnp.asarray(ts)
     fixed = integrator.dt is not None
@@ -185,6 +241,7 @@ def simulate(
     t_final = saved_ts[last]
     valid = ts <= t_final
     final = jax.tree_util.tree_map(lambda x: x[last], sol.ys)
+    t_final, final = guard_stop(adjoint, status != OK, t_final, final)
     # zero what is not data, so that masked reductions and their gradients stay finite
     states = jax.tree_util.tree_map(
         lambda x: jnp.where(valid.reshape((-1,) + (1,) * (x.ndim - 1)), x[:-1], 0.0), sol.ys

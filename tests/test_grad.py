@@ -36,6 +36,14 @@ def _loss_fn(switch="continuous", integrator=Integrator(solver="rk4", dt=0.005))
     return jax.jit(loss), (jnp.asarray(0.5), jnp.asarray(150.0), base.A_m)
 
 
+@functools.cache
+def _grad_fn(switch="continuous"):
+    """The gradient w.r.t. (sigma0, K0, A_m), compiled once per switch and shared by
+    the tests below (compilation, not integration, is what they spend)."""
+    loss, _ = _loss_fn(switch)
+    return jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
+
+
 def _central(f, args, i, index, h):
     def shifted(d):
         a = list(args)
@@ -47,7 +55,7 @@ def _central(f, args, i, index, h):
 
 def test_grad_matches_finite_differences():
     loss, args = _loss_fn()
-    grads = jax.grad(loss, argnums=(0, 1, 2))(*args)
+    grads = _grad_fn()(*args)
     checks = [(0, None, 1e-4), (1, None, 1e-3), (2, (1, 0), 1e-4), (2, (1, 1), 1e-4), (2, (3, 2), 1e-4), (2, (3, 1), 1e-4)]
     for i, index, h in checks:
         g = grads[i] if index is None else grads[i][index]
@@ -58,10 +66,12 @@ def test_grad_matches_finite_differences():
 
 def test_hard_switch_has_no_K0_gradient_but_continuous_does():
     """method.md: the hard switch's derivative w.r.t. K0 is zero almost everywhere."""
-    hard, args = _loss_fn("hard")
-    cont, _ = _loss_fn("continuous")
-    assert float(jax.grad(hard, argnums=1)(*args)) == 0.0
-    assert abs(float(jax.grad(cont, argnums=1)(*args))) > 1e-8
+    _, args = _loss_fn("hard")
+    hard, cont = _grad_fn("hard")(*args), _grad_fn("continuous")(*args)
+    assert float(hard[1]) == 0.0
+    assert abs(float(cont[1])) > 1e-8
+    # the other constants keep their gradient under the hard switch
+    assert abs(float(hard[0])) > 1e-8 and np.all(np.isfinite(np.asarray(hard[2])))
 
 
 @pytest.mark.parametrize("realisation", ["reduced"])

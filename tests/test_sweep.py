@@ -182,14 +182,18 @@ def test_unstable_sample_is_data_and_rows_match_single_runs(tmp_path):
     bad = rows["status"] == "diverged"
     assert np.all(rows["t_final"][bad] < 1.5) and np.all(~rows["settled"][bad])
     assert np.all(rows["num_steps"][bad] < rows["num_steps"][~bad].max() * 3)
+    # the sweep's engine against `jaxadapt simulate`'s diffrax solve of the same scenario:
+    # the same statuses and flags, numbers within 1e3 rtol (rtol 1e-8), steps within a few
     for j in range(len(rows["index"])):
         controller, i = rows["controller"][j], int(rows["index"][j])
         text = sample_scenario_toml(case, controller, draw(case.sampler, case.scenario, spec.seed, i))
         single = run(from_dict(tomllib.loads(text))).summary
         assert single["status"] == rows["status"][j]
         for key, value in single.items():
-            if key in rows and key != "status":
-                np.testing.assert_allclose(rows[key][j], value, rtol=1e-9, atol=1e-12, err_msg=f"{controller} {i} {key}")
+            if key == "num_steps":
+                assert abs(rows[key][j] - value) <= 0.02 * value + 2, f"{controller} {i} {key}"
+            elif key in rows and key != "status":
+                np.testing.assert_allclose(rows[key][j], value, rtol=1e-5, atol=1e-9, err_msg=f"{controller} {i} {key}")
 
 
 def test_changed_sweep_file_is_refused_on_resume(tmp_path, capsys):

@@ -199,6 +199,25 @@ def test_gradient_matches_central_differences(problem, batch):
         assert abs(ad - fd) <= 1e-4 * abs(fd), f"{name}: AD {ad:.10g} vs FD {fd:.10g}"
 
 
+def test_gradient_with_a_falling_rollout_matches_central_differences(problem, batch):
+    """One rollout starts far out and falls (stopped early, frozen): the batch gradient
+    stays finite and matches finite differences; the fallen rollout is data."""
+    tunable = _off_default(problem)
+    plant0 = batch.initial.plant.at[0].set(jnp.array([1.9, -1.9, 0.0, 0.0]))
+    fell = batch._replace(initial=batch.initial._replace(plant=plant0))
+    loss, parts, grads = _evaluate(problem, tunable, fell)
+    assert list(parts["status"]) == [1, 0, 0] and parts["t_final"][0] < 1.45 and parts["fall"][0] > 0
+    h = 1e-5
+    for name in ("observer_poles", "reference_poles", "gamma_k", "K_offset"):
+        leaf = getattr(tunable, name)
+        v = jax.random.normal(jax.random.PRNGKey(len(name)), jnp.shape(leaf))
+        shifted = lambda s: eqx.tree_at(lambda t: getattr(t, name), tunable, leaf + s * v)  # noqa: E731
+        fd = (_evaluate(problem, shifted(h), fell)[0] - _evaluate(problem, shifted(-h), fell)[0]) / (2 * h)
+        ad = float(jnp.sum(getattr(grads, name) * v))
+        assert np.isfinite(ad) and abs(ad) > 1e-8, name
+        assert abs(ad - fd) <= 1e-4 * abs(fd), f"{name}: AD {ad:.10g} vs FD {fd:.10g}"
+
+
 def test_certificate_is_the_only_channel_of_Q_and_mu(problem, batch):
     tunable = _off_default(problem)
     obj = problem.objective

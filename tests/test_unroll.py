@@ -8,8 +8,8 @@ import pytest
 from helpers import paper_scenario, random_linear_design
 
 from jaxadapt import Design, Integrator, initial_state, make_loop, simulate
-from jaxadapt.sweep.samplers import Sampler, draw_batch
 from jaxadapt.engine import simulate_batch
+from jaxadapt.sweep.samplers import Sampler, draw_batch
 from jaxadapt.unroll import Unrolled, batch_last
 
 

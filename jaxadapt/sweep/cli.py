@@ -16,6 +16,8 @@ def main(args) -> int:
     from .store import OUTPUT_DIRS, OUTPUT_FILES
 
     spec = load_spec(args.file)
+    if getattr(args, "engine", None):
+        spec = spec.with_engine(args.engine)
     check_dir(args.out, "--out", files=OUTPUT_FILES, dirs=OUTPUT_DIRS)
     devices = jax.devices()
     if getattr(args, "devices", None):
@@ -26,7 +28,8 @@ def main(args) -> int:
             print(f"jaxadapt: warning: case {case.name}: {w}", file=sys.stderr)
     print(
         f"sweep {spec.name}: {spec.total} rollouts ({len(spec.cases)} case(s) x {len(spec.controllers)} "
-        f"controller(s)), chunks of {spec.chunk}, {spec.lanes} lanes x {len(devices)} device(s) "
+        f"controller(s)), chunks of {spec.chunk}, {spec.lanes} lanes x {len(devices)} device(s), "
+        f"engine {spec.engine} "
         f"[{devices[0].platform}]; out {args.out}",
         flush=True,
     )

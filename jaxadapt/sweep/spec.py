@@ -112,11 +112,17 @@ class SweepSpec:
     chunk: int
     lanes: int
     engine: str
+    lanes_given: bool  # [sweep] lanes set in the file (else the engine's default)
     controllers: tuple[str, ...]
     trajectories: int
     trajectory_dt: float
     cases: tuple[Case, ...]
     hashes: dict  # "config": sha256 of the parsed table; "sweep", "base": {path, sha256} of the files
+
+    def with_engine(self, engine: str) -> "SweepSpec":
+        """The same sweep on another engine (its default lanes, unless the file set them)."""
+        lanes = self.lanes if self.lanes_given else DEFAULT_LANES[engine]
+        return dataclasses.replace(self, engine=engine, lanes=lanes)
 
     def units(self):
         """(case, controller) pairs in table order."""
@@ -367,6 +373,7 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
         chunk=chunk,
         lanes=lanes,
         engine=engine,
+        lanes_given=get("lanes") is not None,
         controllers=tuple(controllers),
         trajectories=trajectories,
         trajectory_dt=trajectory_dt,

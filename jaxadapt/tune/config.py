@@ -245,19 +245,21 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
 
 
 def check_tune_memory(cfg: dict, base: Scenario) -> None:
-    """Refuse a training batch (every rollout keeps `max_steps` reverse-mode
-    checkpoints of its state, `objective.adjoint`) or a validation chunk (each
-    saving its trace) above the memory limit (`jaxadapt.limits`)."""
+    """Refuse a training batch (every rollout keeps its state at every step for
+    reverse mode, `jaxadapt.engine.simulate_lockstep`) or a validation chunk above
+    the memory limit (`jaxadapt.limits`)."""
     n, m = base.design.A.shape[0], base.design.C.shape[0]
     p = np.asarray(base.initial.plant).shape[0]
     b, ic, oc, vc = cfg["batch"], cfg["integrator"], cfg["objective"], cfg["validate"]
     state = limits.state_size(n, m, p, ic["realisation"])
     trace = limits.trace_size(n, m)
     count = limits.save_count(oc["t1"], oc["save_dt"], "[objective] t1, save_dt")
-    # a checkpoint holds the state and the solver's FSAL derivative; the saved trace and its cotangent
-    train_bytes = b["size"] * (2 * ic["max_steps"] * state + 2 * count * trace) * limits.ITEM
-    limits.check_memory(train_bytes, f"a training batch ({b['size']} rollouts x {ic['max_steps']:,} checkpoints)",
-                        "[batch] size, [integrator] max_steps")
+    # reverse mode through the engine's lockstep steps keeps every step's input state
+    # (and every saved time's), and holds one state-sized cotangent per rollout
+    steps = int(round(oc["t1"] / ic["dt"]))
+    train_bytes = b["size"] * ((steps + count + 2) * state + 2 * count * trace) * limits.ITEM
+    limits.check_memory(train_bytes, f"a training batch ({b['size']} rollouts x {steps:,} steps of dt)",
+                        "[batch] size, [integrator] dt")
     count = limits.save_count(vc["t1"], oc["save_dt"], "[validate] t1, [objective] save_dt")
     limits.check_memory(vc["chunk"] * count * trace * limits.ITEM * 2,
                         f"a validation chunk ({vc['chunk']} rollouts x {count:,} save times)", "[validate] chunk, t1")

@@ -39,6 +39,7 @@ from ..simulate import OK, Integrator
 from ..sweep.samplers import Sampler, draw_batch
 from .params import Tunable
 
+
 def _weight(default):
     return eqx.field(converter=lambda x: jnp.asarray(x, dtype=float), default=default)
 

@@ -4,7 +4,7 @@ Both designs are read from scenario files (the base and `tuned.toml`) and sample
 with the same seed, so rollout i of the two sides shares q(0), the arm and the
 relative perturbation of the initial estimates (a paired comparison). Each side
 runs under every switch of `[validate] switches` with the accurate adaptive
-solver; the rows report the success rate (settled: |y| < 0.01 rad from some
+solver on the batch engine (`jaxadapt.engine`); the rows report the success rate (settled: |y| < 0.01 rad from some
 saved time to the end, without a fall) with a 95 % Wilson interval, mean and
 CVaR of the objective's J, settling-time quantiles and peak torque.
 """
@@ -19,13 +19,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..engine import Joint, finish_batch, plant_axes, simulate_batch
 from ..files import atomic_write
-from ..metrics import summarise_trace, trace_fn
+from ..metrics import summary_reducer
 from ..scenario import Scenario
 from ..setup import initial_state, make_loop
-from ..simulate import Integrator, save_times, simulate
+from ..simulate import Integrator, save_times
 from ..sweep.samplers import draw_batch
-from .objective import Objective, aggregate, cost_from_trace
+from .objective import Objective, aggregate, cost_reducer
+
+#: rollouts integrated at once by the engine in a validation chunk
+LANES = 64
 
 
 def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -39,27 +43,31 @@ def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
 
 
 @eqx.filter_jit
-def _rollouts(design, plants, initials, ts, integrator, objective):
-    def one(plant, init):
-        loop = make_loop(plant, design)
-        r = simulate(loop, initial_state(loop, init), ts, integrator, saveat_fn=trace_fn(loop, design))
-        s = summarise_trace(r.ts, r.states, r.valid, r.final, r.status, r.t_final, r.num_steps)
-        c = cost_from_trace(ts, r.states, r.valid, r.status, r.t_final, objective)
-        return {**{k: s[k] for k in ("status", "settled", "settling_time", "peak_abs_u", "num_steps")}, "J": c["cost"]}
-
-    return jax.vmap(one)(plants, initials)
+def _rollouts(design, plants, initials, ts: tuple, integrator, objective, lanes: int):
+    """Summaries and costs of a chunk on the batch engine (both folded in one pass)."""
+    ts = np.asarray(ts)
+    loop = make_loop(plants, design)
+    axes = plant_axes(loop)
+    state0 = jax.vmap(lambda i: initial_state(loop, i))(initials)
+    reducer = Joint((summary_reducer(design, ts), cost_reducer(design, ts, objective)))
+    r = simulate_batch(loop, state0, float(ts[-1]), integrator, t0=float(ts[0]), loop_axes=axes, lanes=lanes,
+                       reducer=reducer, ts=ts)  # fmt: skip
+    s, c = finish_batch(loop, r, reducer, ts, loop_axes=axes, lanes=lanes)
+    return {"status": s.status, "settled": s.settled, "settling_time": s.settling_time, "peak_abs_u": s.peak_abs_u,
+            "num_steps": s.num_steps, "J": c["cost"]}  # fmt: skip
 
 
 def rollouts(scenario: Scenario, switch: str, realisation: str, sampler, seed: int, size: int, t1: float,
              save_dt: float, integrator: Integrator, objective: Objective, chunk: int = 128) -> dict:
     """Per-rollout numbers of `size` held-out rollouts of `scenario` (numpy)."""
     design = dataclasses.replace(scenario.design, switch=switch, realisation=realisation)
-    ts = jnp.asarray(save_times(t1, save_dt))
+    ts = tuple(save_times(t1, save_dt).tolist())
     parts = []
     for start in range(0, size, chunk):
         idx = jnp.arange(start, start + chunk)  # a full chunk always (one compile); cut below
         sample = draw_batch(sampler, scenario, seed, idx)
-        parts.append(jax.device_get(_rollouts(design, sample.plant, sample.initial, ts, integrator, objective)))
+        parts.append(jax.device_get(_rollouts(design, sample.plant, sample.initial, ts, integrator, objective,
+                                              LANES if chunk % LANES == 0 else chunk)))  # fmt: skip
     return {k: np.concatenate([p[k] for p in parts])[:size] for k in parts[0]}
 
 

@@ -1,0 +1,290 @@
+#!/usr/bin/env python
+"""What a user gets: the `jaxadapt` commands timed end to end, beside their reference
+paths, in one run (issue 8).
+
+    python benchmarks/bench_commands.py --quick   # a few minutes: n = 500 per controller
+    python benchmarks/bench_commands.py           # the shipped perturb30 file
+
+1. `jaxadapt sweep sweeps/perturb30.toml` on the engine and with `--engine diffrax`,
+   each in a fresh process with a fresh compilation cache (compilation included),
+   then the engine once more with the cache warm. `--diffrax-n N` runs the reference
+   on the first N samples per controller only (a copy of the file with n = N) and
+   extrapolates its time to the full file (said so in the table).
+2. The engine's cost per rollout-step with the sweep's metrics folded in against
+   without (in-process, one device, the same rollouts).
+3. One tuning gradient of `sweeps/tune.toml`'s loss for 1024 rollouts of 10 s against
+   the forward loss of the same rollouts, with compile times and peak memory.
+4. `jaxadapt tune` wall time per iteration with batches of 512 (from history.csv).
+
+Writes benchmarks/results/commands.{json,md}. Start-up is benchmarks/startup.py.
+"""
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+import tomllib
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+
+
+def _toml_value(v):
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def write_toml(raw: dict, path: Path) -> Path:
+    """A small TOML writer (tables of scalars and lists, nested tables as [a.b])."""
+    lines = []
+
+    def table(prefix, d):
+        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+        if scalars or not prefix:
+            if prefix:
+                lines.append(f"[{prefix}]")
+            lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
+        for k, v in d.items():
+            if isinstance(v, dict):
+                table(f"{prefix}.{k}" if prefix else k, v)
+
+    table("", raw)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def sweep_copy(name: str, folder: Path, n: int | None = None) -> Path:
+    """sweeps/NAME.toml with its paths made absolute (and n replaced)."""
+    src = REPO / "sweeps" / f"{name}.toml"
+    raw = tomllib.loads(src.read_text())
+    raw["sweep"]["base"] = str((src.parent / raw["sweep"]["base"]).resolve())
+    if n is not None:
+        raw["sweep"]["n"] = n
+    return write_toml(raw, folder / f"{name}.toml")
+
+
+def run_command(args, env_extra=None, cwd=None) -> dict:
+    env = {**os.environ, **(env_extra or {})}
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "jaxadapt.cli", *args], env=env, cwd=cwd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if proc.returncode != 0:
+        raise RuntimeError(f"jaxadapt {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return {"wall_s": wall, "stdout_tail": proc.stdout[-600:], "child_maxrss_mb": usage.ru_maxrss / 1024}
+
+
+def bench_sweeps(quick: bool, diffrax_n: int | None, work: Path) -> dict:
+    n = 500 if quick else None
+    path = sweep_copy("perturb30", work, n)
+    raw = tomllib.loads(path.read_text())
+    total = raw["sweep"]["n"] * len(raw["sweep"]["controllers"])
+    out = {"file": "sweeps/perturb30.toml" + (f" (n = {n})" if n else ""), "rollouts": total, "rows": []}
+    cold = {"JAXADAPT_CACHE_DIR": str(work / "cache-engine")}
+    for label, env, extra in (("engine, cold cache", cold, []), ("engine, warm cache", cold, [])):
+        r = run_command(["sweep", str(path), "--out", str(work / f"out-{len(out['rows'])}")], env)
+        out["rows"].append({"command": f"jaxadapt sweep ({label})", "rollouts": total, **r})
+        print(out["rows"][-1]["command"], f"{r['wall_s']:.1f} s", flush=True)
+    ref_path, ref_total = path, total
+    if diffrax_n is not None:
+        (work / "sub").mkdir()
+        ref_path = sweep_copy("perturb30", work / "sub", diffrax_n)
+        ref_total = diffrax_n * len(raw["sweep"]["controllers"])
+    r = run_command(["sweep", str(ref_path), "--out", str(work / "out-diffrax"), "--engine", "diffrax"],
+                    {"JAXADAPT_CACHE_DIR": str(work / "cache-diffrax")})  # fmt: skip
+    row = {"command": "jaxadapt sweep --engine diffrax (cold cache)", "rollouts": ref_total, **r}
+    if ref_total != total:
+        row["extrapolated_wall_s"] = r["wall_s"] * total / ref_total
+    out["rows"].append(row)
+    print(row["command"], f"{r['wall_s']:.1f} s for {ref_total}", flush=True)
+    ref_wall = row.get("extrapolated_wall_s", row["wall_s"])
+    out["speedup_cold"] = ref_wall / out["rows"][0]["wall_s"]
+    out["speedup_warm"] = ref_wall / out["rows"][1]["wall_s"]
+    return out
+
+
+def bench_metrics(quick: bool) -> dict:
+    """Engine with and without the SummaryReducer on the same rollouts (one device)."""
+    import dataclasses
+
+    import equinox as eqx
+    import jax
+    import numpy as np
+
+    from jaxadapt.engine import plant_axes, simulate_batch
+    from jaxadapt.metrics import summary_reducer
+    from jaxadapt.setup import initial_state, make_loop
+    from jaxadapt.sweep.runner import Runner
+    from jaxadapt.sweep.spec import load_spec
+
+    spec = load_spec(REPO / "sweeps" / "perturb30.toml")
+    case = spec.cases[0]
+    sc = case.scenario
+    N, L = (512, 128) if quick else (2048, 256)
+    runner = Runner(dataclasses.replace(spec, chunk=N), devices=jax.devices()[:1])
+    drawn = runner.draw(case, np.arange(N))
+    ts = np.asarray(sc.ts)
+    template = make_loop(sc.plant, sc.design)
+    axes = plant_axes(template)
+    rows = []
+    for label, reducer in (("without metrics", None), ("with the sweep's metrics", summary_reducer(sc.design, ts))):
+
+        def program(plants, initials, reducer=reducer):
+            loop = eqx.tree_at(lambda lp: lp.plant, template, plants)
+            s0 = jax.vmap(lambda i: initial_state(template, i))(initials)
+            r = simulate_batch(loop, s0, float(ts[-1]), sc.integrator, loop_axes=axes, lanes=L, reducer=reducer, ts=ts)
+            return r.num_steps, r.reduced
+
+        t0 = time.perf_counter()
+        compiled = jax.jit(program).lower(drawn.plant, drawn.initial).compile()
+        compile_s = time.perf_counter() - t0
+        best = float("inf")
+        for _ in range(2):
+            t0 = time.perf_counter()
+            steps, _ = jax.block_until_ready(compiled(drawn.plant, drawn.initial))
+            best = min(best, time.perf_counter() - t0)
+        steps = int(np.sum(steps))
+        rows.append({"engine": label, "N": N, "lanes": L, "t1": float(ts[-1]), "compile_s": compile_s, "wall_s": best,
+                     "steps": steps, "us_per_rollout_step": best / steps * 1e6})  # fmt: skip
+        print(label, f"{rows[-1]['us_per_rollout_step']:.3f} us/rollout-step, compile {compile_s:.1f} s", flush=True)
+    return {"rows": rows, "ratio": rows[1]["us_per_rollout_step"] / rows[0]["us_per_rollout_step"]}
+
+
+def peak_rss_mb() -> float:
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def bench_gradient(quick: bool) -> dict:
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    from jaxadapt.tune.config import load_problem
+    from jaxadapt.tune.objective import batch_loss, make_batch
+    from jaxadapt.tune.train import loss_and_grad
+
+    problem = load_problem(REPO / "sweeps" / "tune.toml")
+    N = 128 if quick else 1024
+    batch = make_batch(problem.sampler, problem.base, 1, jnp.arange(N))
+    params, static = eqx.partition(problem.tunable, problem.spec)
+    ts = tuple(problem.ts.tolist())
+    integ = problem.integrator
+
+    @eqx.filter_jit
+    def forward(p):
+        return batch_loss(eqx.combine(p, static), batch, ts, integ, problem.objective)[0]
+
+    out = {"N": N, "t1": float(ts[-1]), "integrator": f"{integ.solver} dt = {integ.dt}, {integ.batching}"}
+    for name, fn in (("forward", lambda: forward(params)),
+                     ("gradient", lambda: loss_and_grad(params, static, batch, ts, integ, problem.objective))):  # fmt: skip
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        out[f"{name}_s"] = time.perf_counter() - t0
+        out[f"{name}_compile_s"] = first - out[f"{name}_s"]
+        out[f"{name}_peak_rss_mb"] = peak_rss_mb()
+        print(name, f"{out[f'{name}_s']:.2f} s (compile {out[f'{name}_compile_s']:.1f} s)", flush=True)
+    out["ratio"] = out["gradient_s"] / out["forward_s"]
+    return out
+
+
+def bench_tune(quick: bool, work: Path) -> dict:
+    src = REPO / "sweeps" / "tune.toml"
+    raw = tomllib.loads(src.read_text())
+    raw["problem"]["base"] = str((src.parent / raw["problem"]["base"]).resolve())
+    raw["optimizer"]["iterations"] = 3
+    raw["batch"]["size"] = 128 if quick else 512
+    raw["validate"]["size"] = 64
+    raw["validate"]["chunk"] = 64
+    raw["validate"]["switches"] = ["continuous"]
+    path = write_toml(raw, work / "tune.toml")
+    r = run_command(["tune", str(path), "--out", str(work / "tune-out")], {"JAXADAPT_CACHE_DIR": str(work / "cache-tune")})
+    import csv
+
+    hist = list(csv.DictReader(open(work / "tune-out" / "history.csv")))
+    secs = [float(h["seconds"]) for h in hist]
+    return {"batch": raw["batch"]["size"], "iterations": len(secs), "seconds_per_iteration": secs,
+            "steady_s": min(secs[1:]) if len(secs) > 1 else secs[0], "command_wall_s": r["wall_s"]}  # fmt: skip
+
+
+def markdown(res: dict) -> str:
+    s = res["sweep"]
+    lines = [f"# The commands, end to end ({res['date']})", "",
+             f"{res['machine']}", "", f"## `jaxadapt sweep` on {s['file']}, {s['rollouts']} rollouts", "",
+             "| command | rollouts | wall s | rollouts/s |", "|---|---|---|---|"]  # fmt: skip
+    for r in s["rows"]:
+        extra = f" (extrapolated to {s['rollouts']}: {r['extrapolated_wall_s']:.0f} s)" if "extrapolated_wall_s" in r else ""
+        lines.append(f"| {r['command']} | {r['rollouts']} | {r['wall_s']:.1f}{extra} | {r['rollouts'] / r['wall_s']:.0f} |")
+    lines += ["", f"Speed-up of the engine over `--engine diffrax`: {s['speedup_cold']:.1f}x (cold cache), "
+              f"{s['speedup_warm']:.1f}x (warm cache).", ""]  # fmt: skip
+    m = res["metrics"]
+    lines += ["## Metrics inside the engine", "", "| engine | N | lanes | compile s | wall s | us / rollout-step |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
+    for r in m["rows"]:
+        lines.append(f"| {r['engine']} | {r['N']} | {r['lanes']} | {r['compile_s']:.1f} | {r['wall_s']:.2f} "
+                     f"| {r['us_per_rollout_step']:.3f} |")
+    lines += ["", f"Ratio with / without metrics: {m['ratio']:.2f} (target 1.3).", ""]
+    g = res["gradient"]
+    lines += ["## One tuning gradient", "",
+              f"{g['N']} rollouts of {g['t1']:g} s ({g['integrator']}): forward {g['forward_s']:.2f} s, gradient "
+              f"{g['gradient_s']:.2f} s, ratio {g['ratio']:.2f} (target 5). Compile: forward {g['forward_compile_s']:.0f} s, "
+              f"gradient {g['gradient_compile_s']:.0f} s. Peak RSS after the gradient: {g['gradient_peak_rss_mb']:.0f} MB.",
+              ""]  # fmt: skip
+    t = res.get("tune")
+    if t:
+        lines += ["## `jaxadapt tune`", "", f"Batch {t['batch']}: seconds per iteration "
+                  f"{', '.join(f'{x:.1f}' for x in t['seconds_per_iteration'])} (the first compiles); "
+                  f"steady {t['steady_s']:.1f} s per iteration.", ""]  # fmt: skip
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--diffrax-n", type=int, default=None, help="reference sweep on this many samples per controller")
+    p.add_argument("--skip", default="", help="comma-separated sections to skip: sweep,metrics,gradient,tune")
+    p.add_argument("--out", type=Path, default=HERE / "results" / "commands.json")
+    a = p.parse_args(argv)
+    skip = set(filter(None, a.skip.split(",")))
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "quick": a.quick,
+           "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; jax {jax.__version__}; "
+                      f"load average at start {os.getloadavg()}"}  # fmt: skip
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        if "sweep" not in skip:
+            res["sweep"] = bench_sweeps(a.quick, a.diffrax_n, work)
+        if "metrics" not in skip:
+            res["metrics"] = bench_metrics(a.quick)
+        if "gradient" not in skip:
+            res["gradient"] = bench_gradient(a.quick)
+        if "tune" not in skip:
+            res["tune"] = bench_tune(a.quick, work)
+    res["load_average_end"] = os.getloadavg()
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(res, indent=2, default=float))
+    if {"sweep", "metrics", "gradient"} <= set(res):
+        a.out.with_suffix(".md").write_text(markdown(res))
+    print(f"wrote {a.out}")
+
+
+if __name__ == "__main__":
+    main()

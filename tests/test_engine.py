@@ -1,0 +1,154 @@
+"""The batch engine (jaxadapt.engine) computes what the reference paths compute:
+the sweep row of `jax.vmap(simulate)` + `summarise_trace`, and the plain VJP."""
+
+import dataclasses
+import tomllib
+from pathlib import Path
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import paper_scenario
+
+from jaxadapt import Integrator, make_loop
+from jaxadapt.engine import batch_vmap, plant_axes, simulate_batch
+from jaxadapt.metrics import SETTLE_TOL, summary_reducer
+from jaxadapt.sweep.runner import Runner
+from jaxadapt.sweep.spec import from_spec_dict
+from jaxadapt.unroll import batch_last_vjp
+
+REPO = Path(__file__).resolve().parents[1]
+SWEEPS = ("perturb30", "basin", "random_init")
+ROWS = 200
+HORIZON = 5.0  # shorter than the shipped 30 s: the rows, not the horizon, are the point
+RTOL = 1e-8  # the shipped scenarios' rtol
+#: numeric columns compared on rows where both engines agree the rollout is ok
+NUMERIC = ("final_max_abs_y", "peak_abs_u", "int_y2", "int_u2", "max_norm_K", "min_certificate_margin",
+           "final_B_error", "final_G_error")  # fmt: skip
+
+
+def _short(name: str) -> dict:
+    path = REPO / "sweeps" / f"{name}.toml"
+    raw = tomllib.loads(path.read_text())
+    raw["sweep"]["base"] = str((path.parent / raw["sweep"]["base"]).resolve())
+    raw["sweep"]["trajectories"] = 0
+    raw.setdefault("scenario", {}).setdefault("simulation", {})["t1"] = HORIZON
+    return raw
+
+
+@pytest.fixture(scope="module", params=SWEEPS)
+def both_engines(request):
+    """The first ROWS rows of a shipped sweep's first case, each controller, both engines."""
+    spec = from_spec_dict(_short(request.param), REPO / "sweeps")
+    case = spec.cases[0]
+    rows = {}
+    for engine in ("unrolled", "diffrax"):
+        runner = Runner(dataclasses.replace(spec, engine=engine, lanes=16 if engine == "diffrax" else 64, chunk=ROWS))
+        for controller in spec.controllers:
+            rows[engine, controller] = runner.chunk(case, controller, np.arange(min(ROWS, case.n)))
+    return spec, rows
+
+
+def _borderline(ref: dict) -> np.ndarray:
+    """Rows whose settled flag rests on a saved |y| within 1e-4 of the tolerance (the
+    engines' solutions differ by about 100 rtol there), or whose final |y| does."""
+    near = np.abs(ref["final_max_abs_y"] / SETTLE_TOL - 1) < 1e-4
+    return near
+
+
+def test_engines_agree_on_shipped_sweeps(both_engines):
+    spec, rows = both_engines
+    for controller in spec.controllers:
+        fast, ref = rows["unrolled", controller], rows["diffrax", controller]
+        np.testing.assert_array_equal(fast["index"], ref["index"])
+        exempt = _borderline(ref)
+        assert exempt.mean() <= 0.01
+        for key in ("status", "settled", "B_hat_settled", "G_hat_settled", "K_settled"):
+            same = (fast[key] == ref[key]) | exempt
+            assert same.all(), f"{controller} {key}: rows {np.flatnonzero(~same)}"
+        ok = (ref["status"] == 0) & ~exempt
+        # same saved time, unless a saved |y| sits on the tolerance (then one save apart)
+        dt = np.diff(np.asarray(spec.cases[0].scenario.ts))[0]
+        settled = ok & ref["settled"]
+        assert np.all(np.abs(fast["settling_time"][settled] - ref["settling_time"][settled]) <= dt + 1e-12)
+        assert np.mean(fast["settling_time"][settled] == ref["settling_time"][settled]) >= 0.99
+        for key in NUMERIC:
+            a, b = fast[key][ok], ref[key][ok]
+            # the two solutions agree to the integrator's tolerance: 1e3 rtol relative, with
+            # an absolute floor at 1e3 rtol of the column's scale
+            tol = 1e3 * RTOL * (np.abs(b) + np.max(np.abs(b)))
+            assert np.all(np.abs(a - b) <= tol), f"{controller} {key}: {np.max(np.abs(a - b) / tol):.3g} x tol"
+        # a fall ends the step in which |y| crosses y_max: the two stop times lie within
+        # a step of each other (a few hundredths of a second here)
+        fell = (ref["status"] == 1) & (fast["status"] == 1)
+        assert np.all(np.abs(fast["t_final"][fell] - ref["t_final"][fell]) < 0.05)
+
+
+def _arm_loops(n, box, seed=0):
+    from jaxadapt.setup import initial_state
+    from jaxadapt.sweep.samplers import Sampler, draw_batch
+
+    sc = paper_scenario("fig5")
+    design = dataclasses.replace(sc.design, realisation="reduced")
+    sample = draw_batch(Sampler(q0_low=jnp.full(2, -box), q0_high=jnp.full(2, box), perturb=0.3), sc, seed, np.arange(n))
+    template = make_loop(sc.plant, design)
+    state0 = jax.vmap(lambda i: initial_state(template, i))(sample.initial)
+    return sc, design, template, sample.plant, state0
+
+
+def test_rows_do_not_depend_on_the_batch_or_padding():
+    """The same rollouts, alone, inside a larger queue with padding, and in another
+    order, give bitwise the same accumulators (per-rollout steps, lanes of one width)."""
+    sc, design, template, plants, state0 = _arm_loops(16, 1.3)
+    ts = np.linspace(0.0, 1.0, 11)
+    reducer = summary_reducer(design, ts)
+    axes = plant_axes(template)
+    integ = Integrator(rtol=1e-8, atol=1e-10, y_max=1.0)  # some start or swing beyond 1 rad
+
+    @jax.jit
+    def run(p, s, count):
+        loop = eqx.tree_at(lambda lp: lp.plant, template, p)
+        return simulate_batch(loop, s, 1.0, integ, loop_axes=axes, lanes=8, reducer=reducer, ts=ts, count=count)
+
+    whole = run(plants, state0, 16)
+    order = np.r_[8:16, 0:8]
+    swapped = run(*jax.tree_util.tree_map(lambda x: x[order], (plants, state0)), 16)
+    padded = run(*jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x[:8]]), (plants, state0)), 16)
+    # padding beyond `count` is never integrated: the same 16 rollouts in a queue of 24
+    for a, b in ((whole, jax.tree_util.tree_map(lambda x: x[np.argsort(order)], swapped)),
+                 (whole, jax.tree_util.tree_map(lambda x: x[:16], padded))):  # fmt: skip
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            np.testing.assert_array_equal(x, y)
+    assert np.all(np.asarray(padded.num_steps[16:]) == 0)
+    assert 0 < int(jnp.sum(whole.status == 1)) < 16  # some fall, some do not
+
+
+def test_unrolled_vjp_is_the_plain_vjp():
+    """Reverse mode through `batch_last_vjp` (both directions unrolled) equals the
+    VJP of the plain vmapped vector field, for batched and shared (design) inputs."""
+    sc, design, template, plants, state0 = _arm_loops(6, 0.8)
+    key = jax.random.PRNGKey(2)
+    state0 = jax.tree_util.tree_map(lambda x: x + 0.1 * jax.random.normal(key, x.shape), state0)
+
+    def loss(gamma_k, G0, way):
+        loop = make_loop(plants, eqx.tree_at(lambda d: (d.gamma_k, d.G0), design, (gamma_k, G0)))
+        leaves, treedef = jax.tree_util.tree_flatten(loop)
+        batched = {id(x) for x in jax.tree_util.tree_leaves(loop.plant)}
+        flags = [id(x) in batched for x in leaves]
+
+        def field(lv, y):
+            return jax.tree_util.tree_unflatten(treedef, lv).vector_field(0.0, y, None)
+
+        y = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), state0)
+        lv = [jnp.moveaxis(x, 0, -1) if f else x for x, f in zip(leaves, flags)]
+        out = way(field, (flags, True), 6)(lv, y)
+        return sum(jnp.sum(jnp.sin(x)) for x in jax.tree_util.tree_leaves(out))
+
+    args = (design.gamma_k, design.G0)
+    fast = jax.jit(jax.grad(lambda g, G: loss(g, G, batch_last_vjp), argnums=(0, 1)))(*args)
+    plain = jax.jit(jax.grad(lambda g, G: loss(g, G, batch_vmap), argnums=(0, 1)))(*args)
+    for a, b in zip(fast, plain):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
+        assert float(jnp.max(jnp.abs(b))) > 0
