@@ -18,7 +18,9 @@ the second (same shapes) should only load from it. Two kinds of run:
   (`compile`, which on a cache hit is the cache retrieval) and the number of programs
   compiled or loaded (`programs`).
 
-Prints the tables and writes benchmarks/results/startup.json. With `--repeats N` each
+Every time is given as wall seconds and, in parentheses, CPU seconds (user + system,
+all threads): on a machine shared with other jobs the CPU time is the steadier number.
+Prints the table and writes benchmarks/results/startup.json. With `--repeats N` each
 pair (fresh cache, first, second) is repeated N times and the best of each is kept
 (the machine may be shared). Set JAXADAPT_CACHE=0 in the environment to see the runs
 without the cache.
@@ -106,11 +108,11 @@ def child(scenario: str, out: str) -> None:
                       "events": events, "cache": cache_hits, "jax": jax.__version__}))
 
 
-def _run(cmd, env):
+def _run(cmd, env, root=ROOT):
     """(wall seconds, CPU seconds of the child: user + system, all threads, process)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True)
+    p = subprocess.run(cmd, env=env, cwd=root, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode not in (0, 3):
@@ -123,23 +125,25 @@ def _cache_size(path: Path) -> tuple[int, int]:
     return len(files), sum(f.stat().st_size for f in files)
 
 
-def measure(scenario: Path, plain: bool) -> dict:
+def measure(scenario: Path, plain: bool, root: Path = ROOT) -> dict:
     out = {}
     with tempfile.TemporaryDirectory(prefix="jaxadapt-startup-") as tmp:
         tmp = Path(tmp)
         env = dict(os.environ)
         env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        if root != ROOT:  # another checkout's jaxadapt (e.g. an older commit, for a before/after)
+            env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
         if plain:
             env["JAXADAPT_CACHE_DIR"] = str(tmp / "cache-plain")
             cmd = [sys.executable, "-m", "jaxadapt.cli", "simulate", str(scenario), "--out", str(tmp / "x.npz")]
             out["plain"] = {}
             for k in ("first", "second"):
-                out["plain"][k], out["plain"][k + "_cpu"], _ = _run(cmd, env)
+                out["plain"][k], out["plain"][k + "_cpu"], _ = _run(cmd, env, root)
             out["plain"]["cache_files"], out["plain"]["cache_bytes"] = _cache_size(tmp / "cache-plain")
         env["JAXADAPT_CACHE_DIR"] = str(tmp / "cache-instrumented")
         cmd = [sys.executable, __file__, "--child", str(scenario), str(tmp / "y.npz")]
         for k in ("first", "second"):
-            wall, cpu, p = _run(cmd, env)
+            wall, cpu, p = _run(cmd, env, root)
             out[k] = json.loads(p.stdout.strip().splitlines()[-1])
             out[k]["outside_wall"], out[k]["outside_cpu"] = wall, cpu
         out["cache_files"], out["cache_bytes"] = _cache_size(tmp / "cache-instrumented")
@@ -190,13 +194,15 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--out", type=Path, default=HERE / "results" / "startup.json")
     p.add_argument("--no-plain", action="store_true", help="skip the plain (uninstrumented) pair of runs")
+    p.add_argument("--root", type=Path, default=ROOT, help="the checkout whose jaxadapt is measured (default: this one)")
     args = p.parse_args()
-    runs = [measure(args.scenario.resolve(), not args.no_plain) for _ in range(args.repeats)]
+    runs = [measure(args.scenario.resolve(), not args.no_plain, args.root.resolve()) for _ in range(args.repeats)]
     best = _best(runs)
     text = table(best)
     print(text)
     result = {
         "scenario": str(args.scenario),
+        "root": str(args.root),
         "best": best,
         "runs": runs,
         "table_md": text,

@@ -198,7 +198,11 @@ def simulate_batch(
     an accepted step is evaluated with the solver's interpolant, as `SaveAt(ts=ts)`
     does, and folded into the rollout's accumulator; nothing per time is stored.
     A step that the divergence test stops is the last: its saved times are folded
-    (as diffrax saves them) and later ones are not.
+    (as diffrax saves them) and later ones are not. Adaptive steps are then capped
+    at the shortest save interval, so that a step holds at most one saved time and
+    its fold is fused into the step (a separate pass over the lanes per saved time
+    cost more than the step); where diffrax would take longer steps the two step
+    sequences differ, and the results agree to the tolerance.
 
     **Arguments:**
     - `loop`, `state0`: a batch, as `jax.vmap(simulate)` would take them (leading
@@ -228,12 +232,18 @@ def simulate_batch(
     rtol, atol = integrator.rtol, integrator.atol
     fixed = integrator.dt is not None
     reducing = reducer is not None
+    h_cap = np.inf
     if reducing:
         ts = np.asarray(ts, dtype)
         if ts.ndim != 1 or ts[0] != t0 or ts[-1] != t1 or np.any(np.diff(ts) <= 0):
             raise ValueError("simulate_batch: ts must increase from t0 to t1")
         ts_arr = jnp.asarray(ts)
         T = ts.shape[0]
+        # no step longer than the shortest save interval: at most one saved time per step
+        spacing = float(np.min(np.diff(ts))) if T > 1 else np.inf
+        h_cap = spacing * (1 - 1e-9)
+        if fixed and integrator.dt > spacing * (1 + 1e-9):
+            raise ValueError(f"simulate_batch: dt = {integrator.dt} is longer than the save interval {spacing:g}")
 
     def field(loop_, t, y):
         return loop_.vector_field(t, y, None)
@@ -257,11 +267,14 @@ def simulate_batch(
         d2 = _rms(div(jax.tree_util.tree_map(jnp.subtract, f1, f0))) / h0
         max_d = jnp.maximum(d1, d2)
         h1 = jnp.where(max_d <= 1e-15, jnp.maximum(1e-6, h0 * 1e-3), (0.01 / max_d) ** (1 / order))
-        return f0, jnp.minimum(100 * h0, h1), fallen, acc
+        return f0, jnp.minimum(jnp.minimum(100 * h0, h1), h_cap), fallen, acc
 
-    def attempt(shared_, per_, tprev, tnext, y, k1, running):
-        """One step attempt; members not `running` keep their values."""
-        loop_, _ = split.rebuild(shared_, per_)
+    def attempt(shared_, per_, tprev, tnext, y, k1, running, acc, t_save):
+        """One step attempt; members not `running` keep their values. With a reducer,
+        also the accumulator with saved time `t_save` folded in at the step's
+        interpolant (the caller keeps it only if the step is accepted and contains
+        t_save: fused into the step, the fold costs no extra pass over the lanes)."""
+        loop_, reducer_ = split.rebuild(shared_, per_)
         h = tnext - tprev
         if not fsal:
             k1 = lax.optimization_barrier(field(loop_, tprev, y))
@@ -276,24 +289,17 @@ def simulate_batch(
                 lambda e, a, b: e / (atol + jnp.maximum(jnp.abs(a), jnp.abs(b)) * rtol), err, y, y1c))
             keep = (scaled < 1) & running
             factor = jnp.clip(0.9 * (1 / scaled) ** (1 / order), jnp.where(keep, 1.0, 0.2), jnp.where(keep, 10.0, 0.9))
-            dt_next = h * factor
+            dt_next = jnp.minimum(h * factor, h_cap)
         stop = keep & diverged(loop_, y1, integrator)
         sel = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(keep, u, v), a, b)  # noqa: E731
-        step = (y1, ks) if reducing else None
-        return sel(y1, y), (sel(ks[-1], k1) if fsal else k1), keep, stop, dt_next, step
-
-    def fold(shared_, per_, tprev, tnext, y0, step, acc, t):
-        """Fold saved time t (inside the step from tprev to tnext) into acc."""
-        loop_, reducer_ = split.rebuild(shared_, per_)
-        y1, ks = step
-        return reducer_.update(loop_, acc, t, _dense(solver, tprev, tnext - tprev, y0, y1, ks, t))
+        folded = reducer_.update(loop_, acc, t_save, _dense(solver, tprev, h, y, y1, ks, t_save)) if reducing else None
+        return sel(y1, y), (sel(ks[-1], k1) if fsal else k1), keep, stop, dt_next, folded
 
     # every per-rollout computation runs on rows of width L: the same vector code for
     # every lane, whatever n (a rollout's bits do not depend on its batch)
     by_lanes = n % L == 0 and n > L
     first_bl = batch_last(first, split.flags(True), L if by_lanes else n)
-    attempt_bl = batch_last(attempt, split.flags(True, True, True, True, True), L)
-    fold_bl = batch_last(fold, split.flags(True, True, True, True, True, True), L) if reducing else None
+    attempt_bl = batch_last(attempt, split.flags(True, True, True, True, True, True, True), L)
 
     y_all = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), state0)
     if by_lanes:
@@ -328,26 +334,14 @@ def simulate_batch(
     carry = (jnp.asarray(0), jnp.where(active, lanes_idx, -1), jnp.full((L,), t0, dtype), lane_tnext, lane_y, lane_k1,
              lane_per, lane_status, jnp.zeros((L,), jnp.int32), lane_acc, jnp.minimum(L, count).astype(jnp.int32), outputs)  # fmt: skip
 
-    def fold_saves(acc, per_, tprev, tnext, y0, step, keep):
-        """Fold every saved time inside the accepted steps (a lane may have several)."""
-
-        def pending(a):
-            return keep & (a.count < T) & (ts_arr[jnp.minimum(a.count, T - 1)] <= tnext)
-
-        def body(a):
-            new = fold_bl(split.shared, per_, tprev, tnext, y0, step, a, ts_arr[jnp.minimum(a.count, T - 1)])
-            go = pending(a)
-            return jax.tree_util.tree_map(lambda u, v: jnp.where(go, u, v), new, a)
-
-        return lax.while_loop(lambda a: jnp.any(pending(a)), body, acc)
-
     def body(c):
         it, idx, tprev, tnext, y, k1, per_, status, steps, acc, next_src, outputs = c
         running = status < 0
-        y_new, k1, keep, stop, dt_next, step = attempt_bl(split.shared, per_, tprev, tnext, y, k1, running)
-        if reducing:
-            acc = fold_saves(acc, per_, tprev, tnext, y, step, keep)
-        y = y_new
+        t_save = ts_arr[jnp.minimum(acc.count, T - 1)] if reducing else None
+        y, k1, keep, stop, dt_next, folded = attempt_bl(split.shared, per_, tprev, tnext, y, k1, running, acc, t_save)
+        if reducing:  # steps are at most one save interval: at most one saved time per step
+            inside = keep & (acc.count < T) & (t_save <= tnext)
+            acc = jax.tree_util.tree_map(lambda u, v: jnp.where(inside, u, v), folded, acc)
         steps = steps + running
         if fixed:
             new_tprev = tnext

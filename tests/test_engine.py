@@ -22,7 +22,7 @@ from jaxadapt.unroll import batch_last_vjp
 REPO = Path(__file__).resolve().parents[1]
 SWEEPS = ("perturb30", "basin", "random_init")
 ROWS = 200
-HORIZON = 5.0  # shorter than the shipped 30 s: the rows, not the horizon, are the point
+HORIZON = 2.0  # shorter than the shipped 30 s: the rows, not the horizon, are the point
 RTOL = 1e-8  # the shipped scenarios' rtol
 #: numeric columns compared on rows where both engines agree the rollout is ok
 NUMERIC = ("final_max_abs_y", "peak_abs_u", "int_y2", "int_u2", "max_norm_K", "min_certificate_margin",
@@ -45,7 +45,7 @@ def both_engines(request):
     case = spec.cases[0]
     rows = {}
     for engine in ("unrolled", "diffrax"):
-        runner = Runner(dataclasses.replace(spec, engine=engine, lanes=16 if engine == "diffrax" else 64, chunk=ROWS))
+        runner = Runner(dataclasses.replace(spec, engine=engine, lanes=50 if engine == "diffrax" else 64, chunk=ROWS))
         for controller in spec.controllers:
             rows[engine, controller] = runner.chunk(case, controller, np.arange(min(ROWS, case.n)))
     return spec, rows

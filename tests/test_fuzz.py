@@ -8,6 +8,7 @@ CI runs the "ci" hypothesis profile (a fixed, derandomised budget; conftest.py);
 the full budget: `HYPOTHESIS_PROFILE=full pytest -n auto tests/test_fuzz.py`.
 """
 
+import copy
 import math
 import re
 import tempfile
@@ -91,8 +92,6 @@ def _reshaped(v, how):
 def mutated(draw, raw: dict):
     """`raw` with one to three mutations: drop or rename a key, change a type,
     insert NaN/inf/huge/negative numbers, reshape a matrix."""
-    import copy
-
     raw = copy.deepcopy(raw)
     for _ in range(draw(st.integers(1, 3))):
         paths = list(_paths(raw))
@@ -109,13 +108,13 @@ def mutated(draw, raw: dict):
         elif op == "rename" and isinstance(last, str):
             parent[last + draw(st.sampled_from(["_", "x", "s", "2"]))] = parent.pop(last)
         elif op == "type":
-            parent[last] = draw(st.sampled_from(OTHER_TYPES))
+            parent[last] = copy.deepcopy(draw(st.sampled_from(OTHER_TYPES)))  # never mutate the constants
         elif op == "number":
             parent[last] = draw(st.sampled_from(NUMBERS) | st.floats(allow_nan=True, allow_infinity=True)
                                 | st.integers(-(2**63), 2**63 - 1))
         else:
             how = draw(st.sampled_from(["flatten", "wrap", "drop", "append", "transpose", "ragged"]))
-            parent[last] = _reshaped(parent[last], how)
+            parent[last] = copy.deepcopy(_reshaped(parent[last], how))
     return raw
 
 
