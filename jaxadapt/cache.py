@@ -78,7 +78,11 @@ def cacheable_checks():
     programs whose inputs are validated beforehand (a scenario's save grid is
     increasing and inside [t0, t1] by construction): a failed check then gives
     NaNs rather than an exception. Uses equinox's `EQX_ON_ERROR` setting (read at
-    trace time from `equinox._errors`); without it, this does nothing."""
+    trace time from `equinox._errors`); without it, this does nothing.
+
+    The traces of equinox's check and of `diffrax.diffeqsolve` are cached in the
+    process (jit), so they are dropped on entry (to trace afresh, without callbacks)
+    and on exit (so that no later solve in this process reuses a NaN-mode check)."""
     try:
         from equinox import _errors
     except ImportError:  # pragma: no cover - another equinox layout: no caching of such programs
@@ -86,8 +90,20 @@ def cacheable_checks():
     if _errors is None or getattr(_errors, "EQX_ON_ERROR", None) != "raise":
         yield  # the user chose another setting (EQX_ON_ERROR=...): keep it
         return
+    _evict_check_traces(_errors)
     _errors.EQX_ON_ERROR = "nan"
     try:
         yield
     finally:
         _errors.EQX_ON_ERROR = "raise"
+        _evict_check_traces(_errors)
+
+
+def _evict_check_traces(_errors) -> None:
+    """Forget the in-process traces that embed equinox's check (see `cacheable_checks`)."""
+    import diffrax
+
+    for fn in (getattr(_errors, "branched_error_if_impl_jit", None), diffrax.diffeqsolve):
+        clear = getattr(getattr(fn, "_cached", None), "clear_cache", None)
+        if clear is not None:
+            clear()

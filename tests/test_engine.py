@@ -73,7 +73,8 @@ def test_engines_agree_on_shipped_sweeps(both_engines):
         dt = np.diff(np.asarray(spec.cases[0].scenario.ts))[0]
         settled = ok & ref["settled"]
         assert np.all(np.abs(fast["settling_time"][settled] - ref["settling_time"][settled]) <= dt + 1e-12)
-        assert np.mean(fast["settling_time"][settled] == ref["settling_time"][settled]) >= 0.99
+        if settled.any():
+            assert np.mean(fast["settling_time"][settled] == ref["settling_time"][settled]) >= 0.99
         for key in NUMERIC:
             a, b = fast[key][ok], ref[key][ok]
             # the two solutions agree to the integrator's tolerance: 1e3 rtol relative, with
