@@ -37,7 +37,7 @@ def _loss_fn(switch="continuous", integrator=Integrator(solver="rk4", dt=0.005))
 
 
 @functools.cache
-def _grad_fn(switch="continuous"):
+def _grad_fn(switch):
     """The gradient w.r.t. (sigma0, K0, A_m), compiled once per switch and shared by
     the tests below (compilation, not integration, is what they spend)."""
     loss, _ = _loss_fn(switch)
@@ -54,8 +54,8 @@ def _central(f, args, i, index, h):
 
 
 def test_grad_matches_finite_differences():
-    loss, args = _loss_fn()
-    grads = _grad_fn()(*args)
+    loss, args = _loss_fn("continuous")
+    grads = _grad_fn("continuous")(*args)
     checks = [(0, None, 1e-4), (1, None, 1e-3), (2, (1, 0), 1e-4), (2, (1, 1), 1e-4), (2, (3, 2), 1e-4), (2, (3, 1), 1e-4)]
     for i, index, h in checks:
         g = grads[i] if index is None else grads[i][index]
