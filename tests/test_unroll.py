@@ -108,9 +108,9 @@ def test_batch_last_layout_and_unbatched_arguments():
 
 def test_unsupported_primitive_is_named():
     def f(x):
-        return jax.lax.fori_loop(0, 3, lambda i, v: v * 2, x)
+        return jax.lax.while_loop(lambda v: jnp.sum(v) < 100.0, lambda v: v * 2, x)  # no static length
 
-    with pytest.raises(NotImplementedError, match="scan|while"):
+    with pytest.raises(NotImplementedError, match="while"):
         batch_last(f, (True,), 4)(jnp.ones((2, 4)))
 
 
