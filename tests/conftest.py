@@ -1,7 +1,15 @@
 import os
 import tempfile
 
-import jax
+# compile faster, run slower: the tests' programs are compiled once and run briefly, so
+# XLA's CPU backend skips LLVM's optimisation passes (about 1.3-1.5x less compile time;
+# the same IEEE arithmetic). Set before JAX starts, and inherited by the command-line
+# subprocesses the tests launch. (Adding --xla_cpu_use_fusion_emitters=false saves more,
+# but then a 1-device and a 2-device sweep no longer give the same bits.)
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
+os.environ["XLA_FLAGS"] = f"{TEST_XLA_FLAGS} {os.environ.get('XLA_FLAGS', '')}".strip()
+
+import jax  # noqa: E402
 from hypothesis import HealthCheck, settings
 
 jax.config.update("jax_enable_x64", True)

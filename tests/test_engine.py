@@ -100,8 +100,9 @@ def _arm_loops(n, box, seed=0):
 
 
 def test_rows_do_not_depend_on_the_batch_or_padding():
-    """The same rollouts, alone, inside a larger queue with padding, and in another
-    order, give bitwise the same accumulators (per-rollout steps, lanes of one width)."""
+    """The same rollouts in another order, with other padding, or with only some of
+    them integrated give bitwise the same accumulators (per-rollout steps, lanes of
+    one width). One queue of 24, so one compiled program."""
     sc, design, template, plants, state0 = _arm_loops(16, 1.3)
     ts = np.linspace(0.0, 1.0, 11)
     reducer = summary_reducer(design, ts)
@@ -113,17 +114,20 @@ def test_rows_do_not_depend_on_the_batch_or_padding():
         loop = eqx.tree_at(lambda lp: lp.plant, template, p)
         return simulate_batch(loop, s, 1.0, integ, loop_axes=axes, lanes=8, reducer=reducer, ts=ts, count=count)
 
-    whole = run(plants, state0, 16)
-    order = np.r_[8:16, 0:8]
-    swapped = run(*jax.tree_util.tree_map(lambda x: x[order], (plants, state0)), 16)
-    padded = run(*jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x[:8]]), (plants, state0)), 16)
-    # padding beyond `count` is never integrated: the same 16 rollouts in a queue of 24
-    for a, b in ((whole, jax.tree_util.tree_map(lambda x: x[np.argsort(order)], swapped)),
-                 (whole, jax.tree_util.tree_map(lambda x: x[:16], padded))):  # fmt: skip
+    def queue(order):
+        return jax.tree_util.tree_map(lambda x: x[np.asarray(order)], (plants, state0))
+
+    whole = run(*queue(np.r_[0:16, 0:8]), 16)
+    swapped = run(*queue(np.r_[8:16, 0:8, 8:16]), 16)  # another order, other padding
+    alone = run(*queue(np.r_[0:8, 8:16, 0:8]), 8)  # rollouts 8..15 queued, never integrated
+    back = np.argsort(np.r_[8:16, 0:8])
+    for a, b in ((jax.tree_util.tree_map(lambda x: x[:16], whole), jax.tree_util.tree_map(lambda x: x[back], swapped)),
+                 (jax.tree_util.tree_map(lambda x: x[:8], whole), jax.tree_util.tree_map(lambda x: x[:8], alone))):  # fmt: skip
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
             np.testing.assert_array_equal(x, y)
-    assert np.all(np.asarray(padded.num_steps[16:]) == 0)
-    assert 0 < int(jnp.sum(whole.status == 1)) < 16  # some fall, some do not
+    # padding beyond `count` is never integrated
+    assert np.all(np.asarray(whole.num_steps[16:]) == 0) and np.all(np.asarray(alone.num_steps[8:]) == 0)
+    assert 0 < int(jnp.sum(whole.status[:16] == 1)) < 16  # some fall, some do not
 
 
 def test_unrolled_vjp_is_the_plain_vjp():

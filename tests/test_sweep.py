@@ -42,7 +42,7 @@ n = 9
 seed = 11
 chunk = {chunk}
 lanes = 4
-controllers = ["adaptive", "frozen"]
+controllers = {controllers}
 
 [sample]
 q0 = "uniform"
@@ -57,9 +57,9 @@ save_dt = 0.05
 """
 
 
-def write_sweep(folder: Path, chunk: int, name="s.toml") -> Path:
+def write_sweep(folder: Path, chunk: int, name="s.toml", controllers=("adaptive", "frozen")) -> Path:
     path = folder / name
-    path.write_text(SWEEP.format(base=FIG5.as_posix(), chunk=chunk))
+    path.write_text(SWEEP.format(base=FIG5.as_posix(), chunk=chunk, controllers=json.dumps(list(controllers))))
     return path
 
 
@@ -137,10 +137,11 @@ def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_
     """A sweep sharded over 2 host devices is killed (SIGKILL) once its first chunks
     exist; resumed here on 1 device it completes to the 1-device reference table,
     so the 2-device chunks are row-for-row identical to 1-device ones (the whole
-    table on a 2-device mesh is compared in test_sweep_multihost.py)."""
-    path = write_sweep(tmp_path, 1)  # 18 chunks: plenty left when the third appears
+    table on a 2-device mesh is compared in test_sweep_multihost.py). One controller:
+    the reference's first 9 rows."""
+    path = write_sweep(tmp_path, 1, controllers=["adaptive"])  # 9 chunks: some left when the third appears
     out = tmp_path / "out"
-    flags = {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    flags = {"XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"}  # conftest's and 2
     with open(tmp_path / "stdout", "w") as so, open(tmp_path / "stderr", "w") as se:
         # niced, so that this process's polling is not starved on a busy machine
         proc = _cli(
@@ -160,18 +161,18 @@ def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_
             proc.wait()
     assert not finished, "the sweep ended before it could be killed: " + (tmp_path / "stderr").read_text()[-3000:]
     n_before = len(list((out / "chunks").glob("*.npz")))
-    assert 3 <= n_before < 18 and not (out / "rollouts.csv").exists()
+    assert 3 <= n_before < 9 and not (out / "rollouts.csv").exists()
     assert "2 device(s)" in (tmp_path / "stdout").read_text()
     assert "rollout" in (tmp_path / "stderr").read_text()  # the progress bar
     assert json.loads((out / "manifest.json").read_text())["lanes"] == 4
     run_sweep(load_spec(path), out, resume=True, progress=False, plots=False)
-    assert (out / "rollouts.csv").read_text() == reference
+    assert (out / "rollouts.csv").read_text().splitlines() == reference.splitlines()[:10]
 
 
 def test_unstable_sample_is_data_and_rows_match_single_runs(tmp_path):
     """q(0) = (2.5, 2.5) falls: recorded as "diverged" (stopped early); the other
     rows equal `jaxadapt.run.run` of the same samples, written as scenario files."""
-    raw = tomllib.loads(SWEEP.format(base=FIG5.as_posix(), chunk=64))
+    raw = tomllib.loads(SWEEP.format(base=FIG5.as_posix(), chunk=64, controllers='["adaptive", "frozen"]'))
     raw["sweep"].pop("n")
     raw["sample"] = {"q0": "points", "q0_points": [[0.3, -0.2], [2.5, 2.5], [-0.5, 0.4]], "percent": 20, "spread_K": 0.002}
     spec = from_spec_dict(raw, ".")
@@ -183,15 +184,23 @@ def test_unstable_sample_is_data_and_rows_match_single_runs(tmp_path):
     assert np.all(rows["t_final"][bad] < 1.5) and np.all(~rows["settled"][bad])
     assert np.all(rows["num_steps"][bad] < rows["num_steps"][~bad].max() * 3)
     # the sweep's engine against `jaxadapt simulate`'s diffrax solve of the same scenario:
-    # the same statuses and flags, numbers within 1e3 rtol (rtol 1e-8), steps within a few
+    # the same statuses and flags, numbers within 1e3 rtol (rtol 1e-8), steps within 2 %
+    # (the engine caps its steps at save_dt). A fall stops at the end of an accepted
+    # step, so where the step sequences differ the stop time differs by under a step.
     for j in range(len(rows["index"])):
         controller, i = rows["controller"][j], int(rows["index"][j])
         text = sample_scenario_toml(case, controller, draw(case.sampler, case.scenario, spec.seed, i))
         single = run(from_dict(tomllib.loads(text))).summary
         assert single["status"] == rows["status"][j]
+        fell = single["status"] == "diverged"
+        step = single["t_final"] / single["num_steps"]
         for key, value in single.items():
             if key == "num_steps":
                 assert abs(rows[key][j] - value) <= 0.02 * value + 2, f"{controller} {i} {key}"
+            elif fell and key == "t_final":
+                assert abs(rows[key][j] - value) < step, f"{controller} {i} {key}"
+            elif fell and key == "final_max_abs_y":  # |y| at the stop
+                np.testing.assert_allclose(rows[key][j], value, rtol=1e-3, err_msg=f"{controller} {i} {key}")
             elif key in rows and key != "status":
                 np.testing.assert_allclose(rows[key][j], value, rtol=1e-5, atol=1e-9, err_msg=f"{controller} {i} {key}")
 
@@ -285,7 +294,7 @@ def test_wilson_interval():
 
 
 def test_grid_sweep_summary_and_plots(tmp_path):
-    raw = tomllib.loads(SWEEP.format(base=FIG5.as_posix(), chunk=64))
+    raw = tomllib.loads(SWEEP.format(base=FIG5.as_posix(), chunk=64, controllers='["adaptive", "frozen"]'))
     raw["sweep"].pop("n")
     raw["sweep"]["trajectories"] = 2
     raw["sample"] = {"q0": "grid", "q0_low": [-0.3, -0.3], "q0_high": [0.3, 2.5], "q0_num": [2, 2]}

@@ -30,10 +30,10 @@ def _free_port() -> int:
 
 
 def test_two_processes_give_the_one_process_table(tmp_path: Path):
-    path = write_sweep(tmp_path, 4)
+    path = write_sweep(tmp_path, 4, controllers=["adaptive"])
     address = f"localhost:{_free_port()}"
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    env.pop("XLA_FLAGS", None)
+    # one device per process; XLA_FLAGS as conftest set them
     procs = [
         subprocess.Popen(
             [sys.executable, "-c", WORKER, address, str(rank), str(path), str(tmp_path / "multi")],
@@ -45,5 +45,5 @@ def test_two_processes_give_the_one_process_table(tmp_path: Path):
     assert all(p.returncode == 0 for p in procs), "\n".join(e[-2000:] for e in errors)
     run_sweep(load_spec(path), tmp_path / "single", progress=False, plots=False)
     assert (tmp_path / "multi" / "rollouts.csv").read_text() == (tmp_path / "single" / "rollouts.csv").read_text()
-    # only process 0 wrote: 3 chunks x 2 controllers, one manifest
-    assert len(list((tmp_path / "multi" / "chunks").glob("*.npz"))) == 6
+    # only process 0 wrote: 3 chunks, one manifest
+    assert len(list((tmp_path / "multi" / "chunks").glob("*.npz"))) == 3

@@ -20,7 +20,6 @@ what makes a sample's row bitwise the same for any chunk size and device count.
 """
 
 import functools
-import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -86,6 +85,9 @@ def rollout_row(plant, initial: Initial, truth, design: Design, ts, integrator: 
     return summarise_trace(r.ts, r.states, r.valid, r.final, r.status, r.t_final, r.num_steps, truth)._asdict()
 
 
+QUEUE_LANES = 16  # engine rollouts queued per device and call, in lanes (padding is free)
+
+
 @functools.cache
 def _program(integrator: Integrator, mesh: Mesh):
     local = jax.vmap(
@@ -144,8 +146,9 @@ class Runner:
         self.devices = list(jax.devices() if devices is None else devices)
         self.mesh = Mesh(np.array(self.devices), (AXIS,))
         self.block = spec.lanes * len(self.devices)
-        # the engine's per-device block: a chunk split evenly, in whole lanes
-        self.device_block = spec.lanes * math.ceil(math.ceil(spec.chunk / len(self.devices)) / spec.lanes)
+        # the engine's per-device queue, fixed (not sized to the chunk or the device
+        # count) so that every chunk runs the same compiled program, bit for bit
+        self.device_block = spec.lanes * QUEUE_LANES
         rep = NamedSharding(self.mesh, PartitionSpec())
         self._replicated = {}
         for case in spec.cases:
