@@ -15,8 +15,9 @@ trajectory is ever stored. Two engines compute the same row:
 
 The sample axis is split over the devices with `jax.shard_map` on a one-axis
 `Mesh` (inputs placed with `NamedSharding`). Because XLA's CPU code for a batch
-depends on the batch's size, fixing the compiled per-device width (`lanes`) is
-what makes a sample's row bitwise the same for any chunk size and device count.
+depends on the batch's size, fixing the compiled per-device shape (the engine's
+queue of `QUEUE_LANES` x `lanes`, the diffrax path's block of `lanes`) is what
+makes a sample's row bitwise the same for any chunk size and device count.
 """
 
 import functools
@@ -40,6 +41,8 @@ from .samplers import draw_batch
 from .spec import Case, SweepSpec, controller_design
 
 AXIS = "samples"
+#: engine rollouts queued per device and call, in lanes (unused places are padding, never integrated)
+QUEUE_LANES = 16
 #: the per-sample values recorded besides the sampler's own (relative Frobenius
 #: deviations of the initial estimates from the case's base estimates)
 DEVIATIONS = ("dB_hat0", "dG_hat0", "dK0")
@@ -83,9 +86,6 @@ def rollout_row(plant, initial: Initial, truth, design: Design, ts, integrator: 
     loop = make_loop(plant, design)
     r = simulate(loop, initial_state(loop, initial), ts, integrator, saveat_fn=trace_fn(loop, design))
     return summarise_trace(r.ts, r.states, r.valid, r.final, r.status, r.t_final, r.num_steps, truth)._asdict()
-
-
-QUEUE_LANES = 16  # engine rollouts queued per device and call, in lanes (padding is free)
 
 
 @functools.cache
