@@ -1,5 +1,6 @@
-"""`jaxadapt tune TUNE.toml --out DIR [--resume]`: train, write the tuned scenario,
-validate on held-out rollouts. The work is in `train`, `validate` and `scenario_config`."""
+"""`jaxadapt tune TUNE.toml --out DIR [--resume]`: train (the gradient path, or the
+baseline `[optimizer] method` names), write the tuned scenario, validate on held-out
+rollouts. The work is in `train`, `search`, `validate` and `scenario_config`."""
 
 import copy
 import sys
@@ -13,8 +14,8 @@ from .params import Tunable
 
 TUNED = "tuned.toml"
 #: what `jaxadapt tune` writes into its folder (checked before it starts)
-OUTPUT_FILES = ("checkpoint.npz", "checkpoint.prev.npz", "history.csv", "loss.png", TUNED, "validation.json",
-                "validation.md")
+OUTPUT_FILES = ("checkpoint.npz", "checkpoint.prev.npz", "search.pkl", "search.prev.pkl", "history.csv", "loss.png",
+                TUNED, "validation.json", "validation.md")
 
 
 def scenario_config(base_config: dict, tunable: Tunable) -> dict:
@@ -35,10 +36,20 @@ def write_tuned(out: Path, problem, tunable: Tunable):
     """DIR/tuned.toml, checked by loading it back as a scenario."""
     cfg = scenario_config(problem.base.config, tunable)
     header = (f"# Tuned by `jaxadapt tune {problem.path}` from the base scenario {problem.config['problem']['base']}.\n"
-              f"# Trained leaves: {', '.join(problem.config['tunable']['train'])}.\n")
+              f"# Method: {problem.config['optimizer']['method']}. "
+              f"Trained leaves: {', '.join(problem.config['tunable']['train'])}.\n")
     path = out / TUNED
     atomic_write(path, lambda tmp: Path(tmp).write_text(header + to_toml(cfg)))
     return load(path)
+
+
+def _plan(problem) -> str:
+    """What the run will spend, in words."""
+    method, sc = problem.config["optimizer"]["method"], problem.config["search"]
+    if method == "adam":
+        return f"adam, {problem.config['optimizer']['iterations']} iterations of {problem.config['batch']['size']} rollouts"
+    limit = f"{sc['rollouts']} rollout evaluations" if sc["budget"] == "rollouts" else f"{sc['seconds']:g} s"
+    return f"{method}, {limit} in steps of {sc['population']} + 1 candidates on {sc['batch_size']} rollouts"
 
 
 def main(args) -> int:
@@ -48,19 +59,23 @@ def main(args) -> int:
 
     problem = load_problem(args.file)
     out = check_dir(args.out, "--out", files=OUTPUT_FILES)
-    check_fresh(out, args.resume)
+    method = problem.config["optimizer"]["method"]
+    check_fresh(out, args.resume, method)
+    from .search import gradient_budget, search
     from .train import plot_history, train
     from .validate import markdown, validate, write
 
     for w in problem.base.warnings:
         print(f"jaxadapt: warning: [problem] base: {w}", file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
-    n = problem.config["optimizer"]["iterations"]
-    b = problem.config["batch"]
-    print(f"tuning {problem.path}: {n} iterations of {b['size']} rollouts, "
-          f"{problem.config['objective']['t1']:g} s each; training {', '.join(problem.config['tunable']['train'])}",
-          flush=True)
-    result = train(problem, out, resume=args.resume)
+    print(f"tuning {problem.path}: {_plan(problem)}, {problem.config['objective']['t1']:g} s each; "
+          f"training {', '.join(problem.config['tunable']['train'])}", flush=True)
+    if method == "adam":
+        result = train(problem, out, resume=args.resume)
+        budget = gradient_budget(problem, result.history)
+    else:
+        result = search(problem, out, resume=args.resume)
+        budget = result.budget
     if result.resumed_from:
         print(f"resumed from iteration {result.resumed_from}")
     plot_history(result.history, out / "loss.png", title=f"jaxadapt tune {Path(args.file).name}")
@@ -77,6 +92,7 @@ def main(args) -> int:
     report["training"] = {"iterations": len(result.history),
                           "first_loss": result.history[0]["loss"], "last_loss": result.history[-1]["loss"],
                           "seconds": sum(r["seconds"] for r in result.history)}
+    report["budget"] = budget
     write(report, out)
     print(markdown(report))
     print(f"wrote {out / 'validation.json'} and {out / 'validation.md'}")

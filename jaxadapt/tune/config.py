@@ -10,6 +10,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -20,8 +22,9 @@ from ..scenario import MAX_MAGNITUDE, MAX_STEPS_LIMIT, SEED_LIMIT, Scenario, Sce
 from ..scenario import number as _number
 from ..simulate import BATCHINGS, SOLVERS, Integrator, save_times
 from ..sweep.samplers import Sampler
+from .hurwitz import MARGIN
 from .objective import Objective, check_output_matrix
-from .params import LEAVES, Tunable, filter_spec, tunable_from_scenario
+from .params import FULL_LEAVES, TRAINABLE, Tunable, filter_spec, tunable_from_scenario
 
 REQUIRED = object()
 SCHEMA: dict[str, dict[str, Any]] = {
@@ -30,6 +33,7 @@ SCHEMA: dict[str, dict[str, Any]] = {
         "train": ["observer_poles", "reference_poles", "gamma_theta", "gamma_k", "sigma0", "K0"],
         "observer_poles": [-3.0, -4.0, -5.0, -6.0],
         "reference_poles": [-3.0, -3.0, -3.0, -3.0],
+        "hurwitz_margin": MARGIN,
     },
     "batch": {
         "size": 64, "seed": 1, "resample": True, "q0_low": [-0.5, -0.5], "q0_high": [0.5, 0.5],
@@ -43,13 +47,27 @@ SCHEMA: dict[str, dict[str, Any]] = {
         "solver": "rk4", "rtol": 1e-6, "atol": 1e-8, "dt": 0.01, "max_steps": 4000, "y_max": math.pi,
         "state_max": 1e4, "realisation": "reduced", "batching": "unrolled",
     },
-    "optimizer": {"iterations": 60, "learning_rate": 0.05, "schedule": "cosine", "warmup": 5, "clip_norm": 1.0},
+    "optimizer": {"method": "adam", "iterations": 60, "learning_rate": 0.05, "schedule": "cosine", "warmup": 5,
+                  "clip_norm": 1.0},
+    "search": {
+        "budget": "rollouts", "rollouts": None, "seconds": None, "population": None, "batch_size": None, "sigma": 0.3,
+        "seed": 0,
+    },
     "validate": {
         "size": 512, "seed": 1000, "t1": None, "switches": ["continuous", "hard"], "rtol": 1e-8, "atol": 1e-10,
         "max_steps": 100_000, "chunk": 128, "cvar_alpha": 0.8,
     },
 }
 SCHEDULES = ("constant", "cosine")
+#: "adam": the gradient path (train.py); "random", "cmaes": the baselines (search.py)
+METHODS = ("adam", "random", "cmaes")
+#: the resource a baseline is given as much of as the gradient path
+BUDGETS = ("rollouts", "seconds")
+
+
+def default_population(dimension: int) -> int:
+    """CMA-ES's default population size, 4 + floor(3 ln d) (Hansen), for both baselines."""
+    return 4 + int(math.floor(3 * math.log(dimension)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,18 +146,22 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     # ---- tunable
     train = get("tunable", "train")
     if not isinstance(train, list) or not all(isinstance(x, str) for x in train):
-        raise ScenarioError(f"[tunable] train: expected a list of names out of {list(LEAVES)}")
+        raise ScenarioError(f"[tunable] train: expected a list of names out of {list(TRAINABLE)}")
     for name in train:
-        if name not in LEAVES:
-            raise ScenarioError(f"[tunable] train: unknown leaf {name!r} (known: {', '.join(LEAVES)})")
+        if name not in TRAINABLE:
+            raise ScenarioError(f"[tunable] train: unknown leaf {name!r} (known: {', '.join(TRAINABLE)})")
     if not train:
         raise ScenarioError("[tunable] train: name at least one leaf")
+    for full, poles in FULL_LEAVES.items():
+        if full in train and poles in train:
+            raise ScenarioError(f"[tunable] train: {full} replaces {poles}; train one of them, not both")
+    margin = _number(get("tunable", "hurwitz_margin"), "[tunable] hurwitz_margin", positive=True)
     poles = {}
     for key in ("observer_poles", "reference_poles"):
         poles[key] = _vector(get("tunable", key), _where("tunable", key), 4)
         if np.any(poles[key] >= 0):
             raise ScenarioError(f"{_where('tunable', key)}: must be negative")
-    cfg["tunable"] = {"train": list(train), **{k: v.tolist() for k, v in poles.items()}}
+    cfg["tunable"] = {"train": list(train), **{k: v.tolist() for k, v in poles.items()}, "hurwitz_margin": margin}
 
     # ---- integrator (training)
     ic = cfg["integrator"]
@@ -157,7 +179,8 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     ic["batching"] = _choice(get("integrator", "batching"), "[integrator] batching", BATCHINGS)
     try:
         tunable = tunable_from_scenario(base, poles["observer_poles"], poles["reference_poles"],
-                                        switch="continuous", realisation=ic["realisation"])
+                                        switch="continuous", realisation=ic["realisation"],
+                                        full=[x for x in train if x in FULL_LEAVES], margin=margin)
     except ValueError as e:
         raise ScenarioError(f"[tunable] {e}") from None
 
@@ -212,6 +235,9 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     pc["schedule"] = _choice(get("optimizer", "schedule"), "[optimizer] schedule", SCHEDULES)
     pc["warmup"] = _number(get("optimizer", "warmup"), "[optimizer] warmup", nonnegative=True, integer=True)
     pc["clip_norm"] = _number(get("optimizer", "clip_norm"), "[optimizer] clip_norm", positive=True)
+    pc["method"] = _choice(get("optimizer", "method"), "[optimizer] method", METHODS)
+    spec = filter_spec(tunable, train)
+    cfg["search"] = _search(get, pc, bc, _dimension(tunable, spec))
 
     # ---- validate
     vc = cfg["validate"]
@@ -239,9 +265,42 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     fingerprint = hashlib.sha256(((text or repr(sorted(raw.items()))) + base_text).encode()).hexdigest()[:16]
     return Problem(
         path=Path(path) if path else Path(root), config=cfg, fingerprint=fingerprint, base=base, tunable=tunable,
-        spec=filter_spec(tunable, train), sampler=sampler, objective=objective, integrator=integrator,
+        spec=spec, sampler=sampler, objective=objective, integrator=integrator,
         ts=save_times(oc["t1"], oc["save_dt"]),
     )
+
+
+def _dimension(tunable: Tunable, spec: Tunable) -> int:
+    """The number of raw numbers that train (the length of the baselines' search vector)."""
+    return sum(int(np.size(x)) for x in jax.tree_util.tree_leaves(eqx.filter(tunable, spec)))
+
+
+def _search(get, pc: dict, bc: dict, dimension: int) -> dict:
+    """[search]: the baselines' budget, population, batch size, scale and seed (search.py).
+    The default rollout budget is the gradient path's, [optimizer] iterations x [batch]
+    size; the default batch size is [batch] size."""
+    sc = {"budget": _choice(get("search", "budget"), "[search] budget", BUDGETS)}
+    population = get("search", "population")
+    sc["population"] = (default_population(dimension) if population is None else
+                        _number(population, "[search] population", positive=True, integer=True))
+    if pc["method"] == "cmaes" and sc["population"] < 2:
+        raise ScenarioError(f"[search] population: CMA-ES needs at least 2, got {sc['population']}")
+    size = get("search", "batch_size")
+    sc["batch_size"] = bc["size"] if size is None else _number(size, "[search] batch_size", positive=True, integer=True)
+    sc["sigma"] = _number(get("search", "sigma"), "[search] sigma", positive=True)
+    sc["seed"] = _number(get("search", "seed"), "[search] seed", nonnegative=True, integer=True, below=SEED_LIMIT)
+    rollouts = get("search", "rollouts")
+    sc["rollouts"] = (pc["iterations"] * bc["size"] if rollouts is None else
+                      _number(rollouts, "[search] rollouts", positive=True, integer=True))
+    step = (sc["population"] + 1) * sc["batch_size"]
+    if pc["method"] != "adam" and sc["budget"] == "rollouts" and sc["rollouts"] < step:
+        raise ScenarioError(f"[search] rollouts: {sc['rollouts']} is less than one step, (population + 1) x "
+                            f"batch_size = {step}")
+    seconds = get("search", "seconds")
+    if sc["budget"] == "seconds" and seconds is None:
+        raise ScenarioError('[search] seconds: required with budget = "seconds"')
+    sc["seconds"] = None if seconds is None else _number(seconds, "[search] seconds", positive=True)
+    return sc
 
 
 def check_tune_memory(cfg: dict, base: Scenario) -> None:

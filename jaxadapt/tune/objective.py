@@ -189,7 +189,11 @@ def batch_loss(
     tunable: Tunable, batch: Batch, ts, integrator: Integrator, objective: Objective, switch: str | None = None
 ):
     """(loss, per-rollout parts): aggregate(J) + certificate_weight mean(J_cert), on
-    the engine (`jax.grad` needs the integrator's fixed step `dt`: lockstep)."""
+    the engine (`jax.grad` needs the integrator's fixed step `dt`: lockstep).
+
+    A rollout that overflows within one step has J_cert = inf; with a zero weight the
+    term is dropped, not 0 x inf = NaN, so that the loss stays the bounded J."""
     parts = _rollouts(tunable, batch, ts, integrator, lambda d: cost_reducer(d, ts, objective), switch)
-    loss = aggregate(parts["cost"], objective.cvar_alpha) + objective.certificate_weight * jnp.mean(parts["certificate"])
-    return loss, parts
+    w = objective.certificate_weight
+    penalty = jnp.where(w > 0, w * jnp.mean(parts["certificate"]), 0.0)
+    return aggregate(parts["cost"], objective.cvar_alpha) + penalty, parts

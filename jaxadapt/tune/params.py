@@ -11,6 +11,12 @@ by clipping:
     gamma_theta, gamma_k, sigma0, K0 = s (softplus(r) + eps)                 (positive)
     K(0)            = (K*_nominal(A_m) + s_K r_K) (.) factor                  (additive offset)
 
+Two optional leaves, absent (None) unless asked for, replace the per-joint poles
+with full matrices, Hurwitz with the margin alpha = `Frame.margin` (`hurwitz`):
+
+    G0_full   X1, X2 -> G0 with eig(A + G0 C) = eig(X1) U eig(X2), Re <= -alpha   (coupled G0)
+    A_m_full  X1, X2 -> q'' = -X1 X2 q + (X1 + X2) q', A_m = T [[0, I], [-Kp, -Kd]] T^-1
+
 Each positive map carries the scale `s` of its default value, so that a raw step
 of 0.1 moves the constant by about 10 % whatever its size. Q's trace is fixed
 because the certificate margin (35) is homogeneous of degree one in Q: without
@@ -27,11 +33,17 @@ import numpy as np
 from .._types import Array, Float, Scalar
 from ..design import arm_reference_model, matching_gain, place_observer_poles, spr_pair
 from ..setup import Design
+from .hurwitz import EPS as HURWITZ_EPS
+from .hurwitz import MARGIN, HurwitzFactors, diagonal_factors, full_observer_gain, full_reference_model, observer_blocks
 
 #: relative floor of every positive map (keeps constants strictly valid in float64)
 EPS = 1e-6
-#: the leaves a user may train
+#: the leaves a user may train, all together
 LEAVES = ("observer_poles", "reference_poles", "Q", "mu", "gamma_theta", "gamma_k", "sigma0", "K0", "K_offset")
+#: the optional full-matrix leaves, each with the pole leaf it replaces
+FULL_LEAVES = {"G0_full": "observer_poles", "A_m_full": "reference_poles"}
+#: every trainable name
+TRAINABLE = LEAVES + tuple(FULL_LEAVES)
 
 
 def positive(raw, scale=1.0):
@@ -99,6 +111,7 @@ class Frame(eqx.Module):
     K_scale: Scalar
     switch: str = eqx.field(static=True, default="continuous")
     realisation: str = eqx.field(static=True, default="reduced")
+    margin: float = eqx.field(static=True, default=MARGIN)  # Hurwitz margin alpha of the full leaves
 
     @property
     def A(self) -> np.ndarray:
@@ -113,7 +126,9 @@ class Tunable(eqx.Module):
     """The design constants as unconstrained leaves (see the module docstring).
 
     Train a subset with `eqx.partition(tunable, filter_spec(tunable, names))`.
-    `frame` holds fixed data and is never trained."""
+    `frame` holds fixed data and is never trained. `G0_full` and `A_m_full` are
+    None unless built (`tunable_from_scenario(..., full=...)`); when present they
+    define G0 and A_m, and the pole leaves they replace are unused."""
 
     observer_poles: Float[Array, " n"]
     reference_poles: Float[Array, " n"]
@@ -125,6 +140,8 @@ class Tunable(eqx.Module):
     K0: Scalar
     K_offset: Float[Array, "m n"]
     frame: Frame
+    G0_full: HurwitzFactors | None = None
+    A_m_full: HurwitzFactors | None = None
 
     # ---- the valid constants
     def observer_pole_values(self) -> Float[Array, " n"]:
@@ -143,10 +160,16 @@ class Tunable(eqx.Module):
         }
 
     def G0(self) -> Float[Array, "n m"]:
-        return place_observer_poles(self.frame.A, self.frame.C, self.observer_pole_values())
+        f = self.frame
+        if self.G0_full is not None:
+            return full_observer_gain(f.A, f.C, *self.G0_full.matrices(f.margin))
+        return place_observer_poles(f.A, f.C, self.observer_pole_values())
 
     def A_m(self) -> Float[Array, "n n"]:
-        return arm_reference_model(self.frame.T, self.reference_pole_values())
+        f = self.frame
+        if self.A_m_full is not None:
+            return full_reference_model(f.T, *self.A_m_full.matrices(f.margin))
+        return arm_reference_model(f.T, self.reference_pole_values())
 
     def Q_value(self) -> Float[Array, "n n"]:
         return spd_normalised(self.Q)
@@ -182,11 +205,15 @@ class Tunable(eqx.Module):
         return K if factor is None else K * factor
 
 
-def tunable_from_scenario(scenario, observer_poles, reference_poles, switch="continuous", realisation="reduced"):
+def tunable_from_scenario(scenario, observer_poles, reference_poles, switch="continuous", realisation="reduced",
+                          full: Iterable[str] = (), margin: float = MARGIN):
     """A `Tunable` whose design equals the scenario's (given the poles it was built from).
 
     `observer_poles` must reproduce the scenario's G0 and `reference_poles` its A_m
-    (checked); the scalars, Q and mu are read from the scenario's design."""
+    (checked); the scalars, Q and mu are read from the scenario's design. `full` names
+    the optional leaves (`FULL_LEAVES`) to build, at the diagonal factors of those
+    poles (`hurwitz.diagonal_factors`), with Hurwitz margin `margin`: every pole must
+    lie below -margin."""
     d, (G_nom, B_nom, T) = scenario.design, scenario.nominal
     obs = np.asarray(observer_poles, dtype=float)
     ref = np.asarray(reference_poles, dtype=float)
@@ -203,7 +230,7 @@ def tunable_from_scenario(scenario, observer_poles, reference_poles, switch="con
         observer_scale=jnp.asarray(np.abs(obs)), reference_scale=jnp.asarray(np.abs(ref)),
         scalar_scale=jnp.asarray(list(scalars.values())),
         K_scale=jnp.asarray(0.1 * float(np.mean(np.abs(cfg_K))) if np.any(cfg_K) else 1.0),
-        switch=switch, realisation=realisation,
+        switch=switch, realisation=realisation, margin=float(margin),
     )
     P_sup = spr_pair(d.A_m, d.C, d.Q)[2]
     m, n = d.C.shape
@@ -215,6 +242,7 @@ def tunable_from_scenario(scenario, observer_poles, reference_poles, switch="con
         **{name: jnp.asarray(inverse_positive(value, value)) for name, value in scalars.items()},
         K_offset=jnp.zeros((m, n)),
         frame=frame,
+        **_full_leaves(tuple(full), d, obs, ref, float(margin)),
     )
     new = tunable.design()
     checks = (("observer_poles", obs, "G0", new.G0, d.G0), ("reference_poles", ref, "A_m", new.A_m, d.A_m))
@@ -224,12 +252,44 @@ def tunable_from_scenario(scenario, observer_poles, reference_poles, switch="con
     return tunable
 
 
-def filter_spec(tunable: Tunable, names: Iterable[str]) -> Tunable:
-    """A pytree of bools like `tunable`: True on the named leaves, False elsewhere."""
-    names = tuple(names)
-    unknown = [x for x in names if x not in LEAVES]
+def _full_leaves(full: tuple, design, obs, ref, margin: float) -> dict:
+    """The requested full-matrix leaves at the diagonal factors of the given poles."""
+    unknown = [x for x in full if x not in FULL_LEAVES]
     if unknown:
-        raise ValueError(f"unknown tunable leaves {unknown} (known: {', '.join(LEAVES)})")
+        raise ValueError(f"unknown full leaves {unknown} (known: {', '.join(FULL_LEAVES)})")
+    if full and not margin > 0:
+        raise ValueError(f"hurwitz_margin: must be positive, got {margin}")
+    out = {}
+    if "G0_full" in full:
+        observer_blocks(design.A, design.C)  # raises unless the blocks have size 2
+        out["G0_full"] = _factors("observer_poles", obs, margin)
+    if "A_m_full" in full:
+        m, n = np.shape(design.C)
+        if n != 2 * m:
+            raise ValueError(f"A_m_full: needs q'' = -Kp q - Kd q' with n = 2 m, got n = {n}, m = {m}")
+        out["A_m_full"] = _factors("reference_poles", ref, margin)
+    return out
+
+
+def _factors(key: str, poles, margin: float) -> HurwitzFactors:
+    if np.any(np.asarray(poles) >= -(margin + HURWITZ_EPS)):
+        raise ValueError(f"{key}: {np.asarray(poles).tolist()} must all lie below -hurwitz_margin = -{margin:g}")
+    return diagonal_factors(poles, margin)
+
+
+def filter_spec(tunable: Tunable, names: Iterable[str]) -> Tunable:
+    """A pytree of bools like `tunable`: True on the named leaves, False elsewhere.
+    A full-matrix leaf must have been built (`tunable_from_scenario(..., full=...)`)."""
+    names = tuple(names)
+    unknown = [x for x in names if x not in TRAINABLE]
+    if unknown:
+        raise ValueError(f"unknown tunable leaves {unknown} (known: {', '.join(TRAINABLE)})")
+    absent = [x for x in names if getattr(tunable, x) is None]
+    if absent:
+        raise ValueError(f"tunable leaves {absent} were not built (tunable_from_scenario(..., full=...))")
+    unused = [poles for full, poles in FULL_LEAVES.items() if poles in names and getattr(tunable, full) is not None]
+    if unused:
+        raise ValueError(f"tunable leaves {unused} are replaced by the full-matrix leaves built here (unused)")
     spec = jax.tree_util.tree_map(lambda _: False, tunable)
     for name in names:
         spec = eqx.tree_at(lambda t, name=name: getattr(t, name), spec, True)

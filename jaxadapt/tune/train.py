@@ -35,6 +35,9 @@ from .params import Tunable
 
 CHECKPOINT = "checkpoint.npz"
 PREVIOUS = "checkpoint.prev.npz"
+#: the baselines' checkpoints (search.py), refused here as these are there
+SEARCH_CHECKPOINT = "search.pkl"
+SEARCH_PREVIOUS = "search.prev.pkl"
 HISTORY = "history.csv"
 
 
@@ -76,14 +79,44 @@ def optimizer_for(problem: Problem):
 
 
 def constants(tunable: Tunable) -> dict:
-    """The valid constants of a tunable (host floats), for logs and reports."""
+    """The valid constants of a tunable (host floats), for logs and reports: the poles,
+    or with a full-matrix leaf the entries of G0 (row-major) or of Kp, Kd
+    (q'' = -Kp q - Kd q') and the spectral abscissa of A0 or A_m."""
     d = tunable.design()
-    out = {f"observer_pole_{i + 1}": float(p) for i, p in enumerate(tunable.observer_pole_values())}
-    out.update({f"reference_pole_{i + 1}": float(p) for i, p in enumerate(tunable.reference_pole_values())})
+    if tunable.G0_full is None:
+        out = {f"observer_pole_{i + 1}": float(p) for i, p in enumerate(tunable.observer_pole_values())}
+    else:
+        out = _entries("G0", d.G0)
+        out["observer_abscissa"] = _abscissa(d.A + d.G0 @ d.C)
+    if tunable.A_m_full is None:
+        out.update({f"reference_pole_{i + 1}": float(p) for i, p in enumerate(tunable.reference_pole_values())})
+    else:
+        X1, X2 = tunable.A_m_full.matrices(tunable.frame.margin)
+        out.update({**_entries("Kp", X1 @ X2), **_entries("Kd", -(X1 + X2)), "reference_abscissa": _abscissa(d.A_m)})
     out.update({k: float(v) for k, v in tunable.scalars().items()})
     out["mu"] = float(d.mu)
     out["K_init_norm"] = float(jnp.linalg.norm(tunable.initial_gain()))
     return out
+
+
+def _entries(name: str, M) -> dict:
+    M = np.asarray(M)
+    return {f"{name}_{i + 1}{j + 1}": float(M[i, j]) for i in range(M.shape[0]) for j in range(M.shape[1])}
+
+
+def _abscissa(M) -> float:
+    """max Re eig(M): how far from the imaginary axis the slowest mode is."""
+    return float(np.max(np.linalg.eigvals(np.asarray(M)).real))
+
+
+def batch_summary(parts: dict) -> dict:
+    """Batch means of the per-rollout parts (host arrays), for history.csv."""
+    return {
+        "mean_cost": float(np.mean(parts["cost"])),
+        "fallen": float(np.mean(parts["status"] != 0)),
+        "near_zero": float(np.mean((parts["status"] == 0) & (parts["final_max_abs_y"] < 0.01))),
+        "certificate": float(np.mean(parts["certificate"])),
+    }
 
 
 class CheckpointError(ScenarioError):
@@ -104,14 +137,20 @@ def _digest(data: dict) -> str:
     return h.hexdigest()
 
 
-def check_fresh(out, resume: bool) -> None:
-    """Refuse a folder holding a checkpoint unless resuming (it would be trained over)."""
-    found = [name for name in (CHECKPOINT, PREVIOUS) if (Path(out) / name).exists()]
+def check_fresh(out, resume: bool, method: str = "adam") -> None:
+    """Refuse a folder holding a checkpoint unless resuming (it would be trained over),
+    and a resume from the checkpoint of the other kind of method (gradient or search)."""
+    found = [name for name in (CHECKPOINT, PREVIOUS, SEARCH_CHECKPOINT, SEARCH_PREVIOUS) if (Path(out) / name).exists()]
     if found and not resume:
         raise CheckpointError(
             f"{out} already holds a tuning checkpoint ({found[0]}); pass --resume to continue it, "
             "or choose another --out"
         )
+    theirs = (CHECKPOINT, PREVIOUS) if method != "adam" else (SEARCH_CHECKPOINT, SEARCH_PREVIOUS)
+    clash = [name for name in found if name in theirs]
+    if clash:
+        raise CheckpointError(f"{out} holds {clash[0]}, the checkpoint of another [optimizer] method than "
+                              f"{method!r}; choose another --out")
 
 
 def _save_checkpoint(out: Path, problem: Problem, iteration: int, params, opt_state, history: list[dict]):
@@ -238,10 +277,7 @@ def train(problem: Problem, out, *, resume: bool = False, progress: bool = True,
             row = {
                 "iteration": it,
                 "loss": loss,
-                "mean_cost": float(np.mean(parts["cost"])),
-                "fallen": float(np.mean(parts["status"] != 0)),
-                "near_zero": float(np.mean((parts["status"] == 0) & (parts["final_max_abs_y"] < 0.01))),
-                "certificate": float(np.mean(parts["certificate"])),
+                **batch_summary(parts),
                 "grad_norm": float(gnorm),
                 "finite": int(np.isfinite(float(gnorm))),
                 "learning_rate": float(lr(it) if callable(lr) else lr),

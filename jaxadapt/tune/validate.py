@@ -143,11 +143,21 @@ def markdown(report: dict) -> str:
             f"| {_fmt(r['settling_time_p50'])} | {_fmt(r['settling_time_p90'])} | {_fmt(r['settling_time_p50_of_settled'])} "
             f"| {_fmt(r['peak_abs_u_p50'])} | {_fmt(r['peak_abs_u_p95'])} |"
         )
+    if "budget" in report:
+        lines += ["", _budget_line(report["budget"])]
     lines += ["", "Paired (same rollout index, same draw):", ""]
     for switch, p in report["paired"].items():
         lines.append(f"- {switch}: only tuned settles {p['only_tuned_settles']}, only default settles "
                      f"{p['only_default_settles']}, both {p['both']}, neither {p['neither']}")
     return "\n".join(lines) + "\n"
+
+
+def _budget_line(b: dict) -> str:
+    """What the tuning spent (`search.budget_report`, `search.gradient_budget`)."""
+    line = f"Tuned by {b['method']}: {b['rollouts']:,} rollout evaluations in {b['steps']} steps, {_fmt(b['seconds'])} s"
+    if b["compile_seconds"] is not None:
+        line += f" (and {_fmt(b['compile_seconds'])} s to compile)"
+    return line + "."
 
 
 def write(report: dict, out) -> None:
