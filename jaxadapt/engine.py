@@ -403,8 +403,8 @@ def simulate_lockstep(
     unrolled: several times slower to run, but it compiles in seconds where the
     unrolled reverse mode takes minutes (tests use it; benchmarks/README.md). A rollout that the divergence test
     stops is frozen from that step on (its state, and so its gradient, stays that
-    of the stop); its later saved times are not folded. A step whose result is not
-    finite is not taken: the rollout stops at the state before it.
+    of the stop); neither the stop state nor later saved times are folded. A step
+    whose result is not finite is not taken: the rollout stops at the state before it.
 
     **Returns:** a `BatchRollout` whose `reduced` holds the accumulators.
     """
@@ -476,8 +476,10 @@ def simulate_lockstep(
 
         was_running = running
         (y, running, t_final, steps), _ = lax.scan(one, (y, running, t_final, steps), jnp.arange(k))
-        # a rollout stopped inside this interval has its stop state at t_final < ts[j + 1]
-        use = was_running & (running | (t_final >= ts_j1(j)))
+        # only states that pass the divergence test are folded: a stop state lies beyond
+        # the limits, and one step can take it there from anywhere (|y| 4e7 seen at RK4
+        # h = 0.01 s), which would swamp the batch's costs and their gradient
+        use = was_running & running
         acc = fold_bl(shared_, per_, acc, ts_j1(j), y, use)
         return (shared_, per_, y, acc, running, t_final, steps), None
 

@@ -179,6 +179,32 @@ def batch(problem):
     return make_batch(problem.sampler, problem.base, 5, jnp.arange(3))
 
 
+
+def test_fallen_rollouts_fold_only_states_within_the_limits(problem):
+    """A fall ends with a step that can leave the limits by orders of magnitude (RK4:
+    |y| 4e7 rad seen). The stop state is not folded, so every fallen rollout's cost
+    parts are bounded by what the limits allow, and the loss and gradient stay finite.
+    The same compiled program as the gradient test (a batch of 3)."""
+    from jaxadapt.sweep.samplers import Sampler
+
+    # sweeps/tune.toml's sampler and seed: its first batch's rollout 372 falls at
+    # t = 1.1 s with |y| = 4e7 rad at the stop (the defaults, RK4 at h = 0.01 s)
+    shipped = Sampler(q0_low=jnp.array([-0.5, -0.5]), q0_high=jnp.array([0.5, 0.5]), perturb=0.3,
+                      spread_B_hat=0.2, spread_G_hat=0.2)  # fmt: skip
+    batch = make_batch(shipped, problem.base, 1, jnp.array([372, 337, 0]))
+    loss, parts, grads = _evaluate(problem, problem.tunable, batch)
+    assert parts["status"][0] != 0 and parts["final_max_abs_y"][0] > 1e6  # the case at issue is in the batch
+    integ = problem.integrator
+    n, m = problem.base.design.A.shape[0], problem.base.design.C.shape[0]
+    # y'y + rho u'u for states within |y| <= y_max and |x| <= state_max (u = -K x_hat)
+    bound = m * integ.y_max**2 + float(problem.objective.rho) * m * (n * integ.state_max**2) ** 2
+    assert np.all(parts["track"] <= parts["t_final"] * bound)
+    assert np.isfinite(parts["certificate"]).all()
+    objective = problem.objective
+    cap = float(objective.cost_cap)
+    assert np.isfinite(loss) and loss <= cap + float(objective.fall_weight) + float(objective.certificate_weight) * cap
+    assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree_util.tree_leaves(grads))
+
 def test_gradient_matches_central_differences(problem, batch):
     """Every trained leaf, along a random direction, to 1e-4 relative (float64)."""
     tunable = _off_default(problem)

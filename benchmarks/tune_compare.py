@@ -1,0 +1,210 @@
+#!/usr/bin/env python
+"""Gradient tuning against random search and CMA-ES at equal budget (issue 11).
+
+    nice -n 10 python benchmarks/tune_compare.py --out /work/runs/tune_compare
+    nice -n 10 python benchmarks/tune_compare.py --out DIR --seeds 1 2 3 --methods adam cmaes
+
+For every (method, seed) a copy of `sweeps/tune.toml` (or `--file`) is run with
+`jaxadapt tune`, in its own folder, resumed where a folder exists (so the study
+survives a kill). The seed sets the training batches (`[batch] seed`) and the
+search's draws (`[search] seed`); the held-out set (`[validate]`) is the same for all.
+
+Budget (`--budget`):
+- `rollouts`: every method gets the gradient run's iterations x batch size rollout
+  evaluations (each gradient rollout, forward and reverse, counted as one);
+- `seconds` (default): each search gets the wall time of the gradient run with the
+  same seed, its compile excluded (iteration 0's time replaced by the median of the
+  others); the searches' compile is not charged either. So the gradient runs first.
+
+Then each tuned scenario is simulated on the paper's fig5 scenario (settling time,
+peak torque), and `--generalise` runs `jaxadapt sweep` of a perturb30 copy (n
+rollouts per controller) on it: a distribution it was not trained on.
+Writes DIR/compare.json and DIR/compare.md (the table of docs/tuning.md).
+"""
+
+import argparse
+import copy
+import json
+import math
+import statistics
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+sys.path.insert(0, str(HERE))
+from bench_commands import write_toml  # noqa: E402
+
+
+def run(args: list[str], log: Path) -> None:
+    with open(log, "a") as f:
+        code = subprocess.call([sys.executable, "-m", "jaxadapt.cli", *args], cwd=REPO, stdout=f, stderr=subprocess.STDOUT)
+    if code != 0:
+        sys.exit(f"tune_compare: `jaxadapt {' '.join(args)}` exited {code}; see {log}")
+
+
+def variant(raw: dict, base_dir: Path, method: str, seed: int, budget: str, seconds: float | None,
+            search_batch: int | None) -> dict:  # fmt: skip
+    cfg = copy.deepcopy(raw)
+    cfg["problem"]["base"] = str((base_dir / cfg["problem"]["base"]).resolve())
+    cfg["batch"]["seed"] = seed
+    cfg["optimizer"]["method"] = method
+    search = cfg.setdefault("search", {})
+    search["seed"] = seed
+    if search_batch:
+        search["batch_size"] = search_batch
+    if method != "adam" and budget == "seconds":
+        search["budget"] = "seconds"
+        search["seconds"] = float(seconds)
+    return cfg
+
+
+def gradient_seconds(history: Path) -> float:
+    """The gradient run's training time without its compile (in iteration 0)."""
+    import csv
+
+    s = [float(r["seconds"]) for r in csv.DictReader(history.open())]
+    return statistics.median(s[1:]) * len(s) if len(s) > 1 else s[0]
+
+
+FIG5 = """
+import json, sys
+import jax
+jax.config.update("jax_enable_x64", True)
+from jaxadapt.cache import enable_cache
+enable_cache()
+from jaxadapt.run import run
+from jaxadapt.scenario import load
+print(json.dumps(run(load(sys.argv[1])).summary))
+"""
+
+
+def fig5_price(tuned: Path, folder: Path, log: Path) -> dict:
+    """The tuned file's own scenario (the paper's fig5 with the tuned constants):
+    settling time, peak torque and the rest of its summary."""
+    done = folder / "fig5_tuned.json"
+    if not done.exists():
+        text = subprocess.check_output([sys.executable, "-c", FIG5, str(tuned)], cwd=REPO, text=True)
+        done.write_text(text.strip().splitlines()[-1])
+    return json.loads(done.read_text())
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--file", default=str(REPO / "sweeps" / "tune.toml"))
+    p.add_argument("--out", required=True)
+    p.add_argument("--methods", nargs="+", default=["adam", "random", "cmaes"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
+    p.add_argument("--budget", choices=("seconds", "rollouts"), default="seconds")
+    p.add_argument("--search-batch", type=int, default=64, help="[search] batch_size of the baselines")
+    p.add_argument("--generalise", type=int, default=0, help="n per controller of a perturb30 sweep on each tuned file")
+    a = p.parse_args(argv)
+    src = Path(a.file).resolve()
+    raw = tomllib.loads(src.read_text())
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for seed in a.seeds:
+        grad_s = None
+        for method in sorted(a.methods, key=lambda m: m != "adam"):
+            folder = out / f"{method}-{seed}"
+            log = out / f"{method}-{seed}.log"
+            if method != "adam" and a.budget == "seconds":
+                if "adam" not in a.methods:
+                    sys.exit("tune_compare: --budget seconds needs the adam run (its wall time is the budget)")
+                grad_s = gradient_seconds(out / f"adam-{seed}" / "history.csv")
+            cfg = variant(raw, src.parent, method, seed, a.budget, grad_s, a.search_batch)
+            path = write_toml(cfg, out / f"{method}-{seed}.toml")
+            if not (folder / "validation.json").exists():
+                resume = ["--resume"] if folder.exists() and any(folder.glob("*")) else []
+                print(f"tune_compare: {method} seed {seed} ...", flush=True)
+                run(["tune", str(path), "--out", str(folder), *resume], log)
+            report = json.loads((folder / "validation.json").read_text())
+            row = {"method": method, "seed": seed, "budget": report["budget"], "rows": report["rows"],
+                   "fig5": fig5_price(folder / "tuned.toml", folder, log)}  # fmt: skip
+            if a.generalise:
+                row["generalise"] = generalise(folder, a.generalise, log)
+            rows.append(row)
+    result = {"file": str(src), "budget": a.budget, "search_batch": a.search_batch, "runs": rows}
+    (out / "compare.json").write_text(json.dumps(result, indent=2, default=float))
+    (out / "compare.md").write_text(markdown(result))
+    print(markdown(result))
+    return 0
+
+
+def generalise(folder: Path, n: int, log: Path) -> dict:
+    """`jaxadapt sweep` of perturb30 (q(0) in [-pi/3, pi/3]^2, arm +-30 %, nominal
+    initial estimates; n per controller) with the tuned file as its base."""
+    raw = tomllib.loads((REPO / "sweeps" / "perturb30.toml").read_text())
+    raw["sweep"]["base"] = str((folder / "tuned.toml").resolve())
+    raw["sweep"]["n"] = n
+    raw["sweep"]["controllers"] = ["adaptive"]
+    raw["sweep"]["chunk"] = min(n, raw["sweep"]["chunk"])
+    path = write_toml(raw, folder / "perturb30_tuned.toml")
+    sweep_out = folder / "perturb30"
+    if not (sweep_out / "summary.json").exists():
+        resume = ["--resume"] if sweep_out.exists() else []
+        run(["sweep", str(path), "--out", str(sweep_out), *resume], log)
+    groups = json.loads((sweep_out / "summary.json").read_text())["groups"]
+    g = groups[0]
+    return {"n": g["n"], "success_rate": g["success_rate"], "success_wilson95": g["success_wilson95"],
+            "fallen": g["status"].get("diverged", 0) / g["n"]}  # fmt: skip
+
+
+def _pct(x):
+    return f"{100 * x:.1f}"
+
+
+def markdown(result: dict) -> str:
+    lines = [
+        f"Budget: equal {result['budget']} (searches on batches of {result['search_batch']}); held-out: each run's "
+        "validation.json (the same seed and size for every run). fig5: the tuned constants on the paper's scenario.",
+        "",
+        "| method | seed | rollout evaluations | wall s (compile) | held-out settled [95 %] | fallen | CVaR0.8 J "
+        "| fig5 settling s | fig5 peak torque |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    defaults = {}
+    for r in result["runs"]:
+        b = r["budget"]
+        for name, v in r["rows"].items():
+            kind, switch = name.split("/")
+            if kind == "default":
+                defaults.setdefault(switch, v)
+        tuned = {k.split("/")[1]: v for k, v in r["rows"].items() if k.startswith("tuned/")}
+        v = tuned.get("continuous") or next(iter(tuned.values()))
+        lo, hi = v["success_95"]
+        comp = b.get("compile_seconds")
+        wall = f"{b['seconds']:.0f}" + (f" ({comp:.0f})" if comp is not None else "")
+        f5 = r["fig5"]
+        lines.append(
+            f"| {r['method']} | {r['seed']} | {b['rollouts']:,} | {wall} | {_pct(v['success_rate'])} "
+            f"[{_pct(lo)}, {_pct(hi)}] | {_pct(v['fallen_rate'])} | {v['J_cvar_0.8']:.3g} "
+            f"| {_fmt(f5.get('settling_time'))} | {_fmt(f5.get('peak_abs_u'))} |"
+        )
+    for switch, v in defaults.items():
+        lo, hi = v["success_95"]
+        lines.append(f"| defaults ({switch}) | - | - | - | {_pct(v['success_rate'])} [{_pct(lo)}, {_pct(hi)}] "
+                     f"| {_pct(v['fallen_rate'])} | {v['J_cvar_0.8']:.3g} | | |")  # fmt: skip
+    if any("generalise" in r for r in result["runs"]):
+        lines += ["", "Second held-out distribution (perturb30: q(0) in [-pi/3, pi/3]^2, nominal initial estimates):", "",
+                  "| method | seed | n | settled [95 %] | fallen |", "|---|---|---|---|---|"]  # fmt: skip
+        for r in result["runs"]:
+            g = r.get("generalise")
+            if g:
+                lo, hi = g["success_wilson95"]
+                lines.append(f"| {r['method']} | {r['seed']} | {g['n']} | {_pct(g['success_rate'])} [{_pct(lo)}, "
+                             f"{_pct(hi)}] | {_pct(g['fallen'])} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(x):
+    if x is None:
+        return "-"
+    return "inf" if isinstance(x, float) and math.isinf(x) else f"{x:.3g}"
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
