@@ -100,9 +100,15 @@ def main(argv=None) -> int:
     p.add_argument("--budget", choices=("seconds", "rollouts"), default="seconds")
     p.add_argument("--search-batch", type=int, default=64, help="[search] batch_size of the baselines")
     p.add_argument("--generalise", type=int, default=0, help="n per controller of a perturb30 sweep on each tuned file")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a value of the tune file (TOML syntax), e.g. --set batch.size=128")
     a = p.parse_args(argv)
     src = Path(a.file).resolve()
     raw = tomllib.loads(src.read_text())
+    for item in a.set:
+        key, _, value = item.partition("=")
+        section, _, name = key.partition(".")
+        raw.setdefault(section, {})[name] = tomllib.loads(f"v = {value}")["v"]
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -127,7 +133,7 @@ def main(argv=None) -> int:
             if a.generalise:
                 row["generalise"] = generalise(folder, a.generalise, log)
             rows.append(row)
-    result = {"file": str(src), "budget": a.budget, "search_batch": a.search_batch, "runs": rows}
+    result = {"file": str(src), "overrides": a.set, "budget": a.budget, "search_batch": a.search_batch, "runs": rows}
     (out / "compare.json").write_text(json.dumps(result, indent=2, default=float))
     (out / "compare.md").write_text(markdown(result))
     print(markdown(result))

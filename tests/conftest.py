@@ -2,9 +2,10 @@ import os
 import tempfile
 
 # compile faster, run slower: the tests' programs are compiled once and run briefly, so
-# XLA's CPU backend skips LLVM's optimisation passes (about 1.3-1.5x less compile time;
-# the same IEEE arithmetic). Set before JAX starts, and inherited by the command-line
-# subprocesses the tests launch. (Adding --xla_cpu_use_fusion_emitters=false saves more,
+# XLA's CPU backend skips LLVM's optimisation passes (about 1.3-1.5x less compile time).
+# The last bits differ from an optimised build's (a sweep program's outputs do), so every
+# comparison in the tests is made within this one setting or to a tolerance. Set before
+# JAX starts, and inherited by the command-line subprocesses the tests launch. (Adding --xla_cpu_use_fusion_emitters=false saves more,
 # but then a 1-device and a 2-device sweep no longer give the same bits.)
 TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
 os.environ["XLA_FLAGS"] = f"{TEST_XLA_FLAGS} {os.environ.get('XLA_FLAGS', '')}".strip()

@@ -354,6 +354,7 @@ def test_cli_writes_a_loadable_tuned_scenario(tune_file, problem, tmp_path):
         ({"validate": {"seed": 5}}, "[validate] seed"),
         ({"tunable": {"reference_poles": [-1.0, -2.0, -3.0, 1.0]}}, "[tunable] reference_poles"),
         ({"tunable": {"observer_poles": [-2.0, -3.0, -3.0, -3.0]}}, "[tunable] observer_poles: [-2.0, -3.0, -3.0, -3.0] do not"),
+        ({"objective": {"saturation": "clip"}}, "[objective] saturation: must be one of ['tanh', 'log']"),
     ],
 )
 def test_tune_file_errors_name_the_field(patch, message):
@@ -363,6 +364,20 @@ def test_tune_file_errors_name_the_field(patch, message):
     with pytest.raises(ScenarioError) as e:
         from_dict(raw)
     assert message in str(e.value)
+
+
+def test_saturations_bound_the_cost_and_keep_its_slope():
+    """tanh saturates at cap and its slope vanishes like exp(-2 J / cap); log1p keeps
+    a slope of about cap / J, which is what still steers a rollout heading for a fall."""
+    from jaxadapt.tune.objective import Objective
+
+    x = jnp.array([0.0, 1.0, 50.0, 1e3])
+    for sat, value, slope in (("tanh", lambda v: 10 * np.tanh(v / 10), lambda v: 1 - np.tanh(v / 10) ** 2),
+                              ("log", lambda v: 10 * np.log1p(v / 10), lambda v: 10 / (10 + v))):  # fmt: skip
+        o = Objective(cost_cap=10.0, saturation=sat)
+        np.testing.assert_allclose(o.saturate(x), value(np.asarray(x)), rtol=1e-14)
+        np.testing.assert_allclose(jax.vmap(jax.grad(o.saturate))(x), slope(np.asarray(x)), rtol=1e-12, atol=1e-300)
+    assert float(jax.grad(Objective(saturation="log").saturate)(1e3)) > 1e6 * float(jax.grad(Objective().saturate)(1e3))
 
 
 def test_shipped_tune_file_loads():

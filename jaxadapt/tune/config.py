@@ -23,7 +23,7 @@ from ..scenario import number as _number
 from ..simulate import BATCHINGS, SOLVERS, Integrator, save_times
 from ..sweep.samplers import Sampler
 from .hurwitz import MARGIN
-from .objective import Objective, check_output_matrix
+from .objective import SATURATIONS, Objective, check_output_matrix
 from .params import FULL_LEAVES, TRAINABLE, Tunable, filter_spec, tunable_from_scenario
 
 REQUIRED = object()
@@ -41,11 +41,11 @@ SCHEMA: dict[str, dict[str, Any]] = {
     },
     "objective": {
         "t1": 10.0, "save_dt": 0.05, "rho": 1e-4, "cvar_alpha": 0.0, "settle_weight": 1.0, "settle_tol": 0.05,
-        "settle_window": 0.2, "fall_weight": 10.0, "cost_cap": 10.0, "certificate_weight": 0.0,
+        "settle_window": 0.2, "fall_weight": 10.0, "cost_cap": 10.0, "certificate_weight": 0.0, "saturation": "tanh",
     },
     "integrator": {
         "solver": "rk4", "rtol": 1e-6, "atol": 1e-8, "dt": 0.01, "max_steps": 4000, "y_max": math.pi,
-        "state_max": 1e4, "realisation": "reduced", "batching": "unrolled",
+        "state_max": 1e4, "realisation": "reduced", "batching": "vmap",
     },
     "optimizer": {"method": "adam", "iterations": 60, "learning_rate": 0.05, "schedule": "cosine", "warmup": 5,
                   "clip_norm": 1.0},
@@ -223,6 +223,7 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     oc["settle_window"] = _number(get("objective", "settle_window"), "[objective] settle_window", positive=True)
     if oc["settle_window"] > 1:
         raise ScenarioError("[objective] settle_window: a fraction of the horizon, at most 1")
+    oc["saturation"] = _choice(get("objective", "saturation"), "[objective] saturation", SATURATIONS)
     objective = Objective(**{k: oc[k] for k in oc if k not in ("t1", "save_dt")})
     if oc["certificate_weight"] == 0 and any(x in train for x in ("Q", "mu")):
         raise ScenarioError("[tunable] train: Q and mu act only through the certificate term; "

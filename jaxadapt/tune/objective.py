@@ -6,7 +6,12 @@ Per rollout, over the horizon [0, T] (trapezoid on the saved grid):
     J_track  = int_0^{t_f} (y^T y + rho u^T u) dt
     J_settle = mean over the last `settle_window` T of z / (1 + z),  z = |y|^2 / tol^2
                (an entry after a fall counts as 1)
-    J        = cap tanh((J_track + w_settle J_settle) / cap) + w_fall (T - t_f) / T
+    J        = cap S((J_track + w_settle J_settle) / cap) + w_fall (T - t_f) / T
+
+with S = tanh (`saturation = "tanh"`, bounded by 1) or S = log1p (`"log"`, unbounded
+but slow). The fall term is piecewise constant in the constants (zero gradient), so
+a rollout heading for a fall steers the gradient only through J_track: tanh's
+derivative vanishes like exp(-2 J / cap) there, log1p's like cap / J.
 
 where t_f is where the solve stopped (T, or the fall: the core's terminating
 event ends the solve there). A falling arm therefore costs at most
@@ -39,6 +44,9 @@ from ..simulate import OK, Integrator
 from ..sweep.samplers import Sampler, draw_batch
 from .params import Tunable
 
+#: how a rollout's J_track + J_settle is saturated (module docstring)
+SATURATIONS = ("tanh", "log")
+
 
 def _weight(default):
     return eqx.field(converter=lambda x: jnp.asarray(x, dtype=float), default=default)
@@ -56,8 +64,15 @@ class Objective(eqx.Module):
     cost_cap: Array = _weight(10.0)
     certificate_weight: Array = _weight(0.0)
     cvar_alpha: float = eqx.field(static=True, default=0.0)
+    saturation: str = eqx.field(static=True, default="tanh")
+
+    def saturate(self, x):
+        """cap S(x / cap), S = tanh or log1p (module docstring)."""
+        return self.cost_cap * (jnp.tanh if self.saturation == "tanh" else jnp.log1p)(x / self.cost_cap)
 
     def __check_init__(self):
+        if self.saturation not in SATURATIONS:
+            raise ValueError(f"saturation: must be one of {SATURATIONS}, got {self.saturation!r}")
         for name in ("rho", "settle_weight", "fall_weight", "certificate_weight"):
             if not float(getattr(self, name)) >= 0:
                 raise ValueError(f"{name}: must be non-negative, got {getattr(self, name)}")
@@ -141,7 +156,7 @@ class CostReducer(AbstractReducer):
         missing = self.window_size - jnp.clip(acc.count - self.window_from, 0, self.window_size)
         settle = (acc.settle + missing) / self.window_size
         fall = jnp.where(status == OK, 0.0, (ts[-1] - t_final) / horizon)
-        cost = o.cost_cap * jnp.tanh((acc.track + o.settle_weight * settle) / o.cost_cap) + o.fall_weight * fall
+        cost = o.saturate(acc.track + o.settle_weight * settle) + o.fall_weight * fall
         return {"cost": cost, "track": acc.track, "settle": settle, "fall": fall,
                 "certificate": acc.certificate / horizon, "status": status, "t_final": t_final,
                 "final_max_abs_y": jnp.max(jnp.abs(loop.plant.output(final.plant))), "num_steps": num_steps}

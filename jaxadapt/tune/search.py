@@ -299,7 +299,8 @@ def _progress_bar(problem: Problem, state: dict):
     if steps is not None:
         return tqdm(total=steps, initial=state["step"], desc="search", unit="step", dynamic_ncols=True)
     return tqdm(
-        total=problem.config["search"]["seconds"], initial=state["seconds"], desc="search", unit="s", dynamic_ncols=True
+        total=problem.config["search"]["seconds"], initial=state["seconds"], desc="search", unit="s", dynamic_ncols=True,
+        bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s of evaluation [{elapsed}<{remaining}{postfix}]",
     )
 
 
