@@ -84,7 +84,7 @@ print(json.dumps(run(load(sys.argv[1])).summary))
 def fig5_price(tuned: Path, folder: Path, log: Path) -> dict:
     """The tuned file's own scenario (the paper's fig5 with the tuned constants):
     settling time, peak torque and the rest of its summary."""
-    done = folder / "fig5_tuned.json"
+    done = folder / ("fig5_tuned.json" if tuned.name == "tuned.toml" else "fig5_default.json")
     if not done.exists():
         text = subprocess.check_output([sys.executable, "-c", FIG5, str(tuned)], cwd=REPO, text=True)
         done.write_text(text.strip().splitlines()[-1])
@@ -133,7 +133,9 @@ def main(argv=None) -> int:
             if a.generalise:
                 row["generalise"] = generalise(folder, a.generalise, log)
             rows.append(row)
-    result = {"file": str(src), "overrides": a.set, "budget": a.budget, "search_batch": a.search_batch, "runs": rows}
+    base = (src.parent / raw["problem"]["base"]).resolve()
+    result = {"file": str(src), "overrides": a.set, "budget": a.budget, "search_batch": a.search_batch, "runs": rows,
+              "default_fig5": fig5_price(base, out, out / "defaults.log")}  # fmt: skip
     (out / "compare.json").write_text(json.dumps(result, indent=2, default=float))
     (out / "compare.md").write_text(markdown(result))
     print(markdown(result))
@@ -192,8 +194,10 @@ def markdown(result: dict) -> str:
         )
     for switch, v in defaults.items():
         lo, hi = v["success_95"]
+        f5 = result.get("default_fig5", {})
         lines.append(f"| defaults ({switch}) | - | - | - | {_pct(v['success_rate'])} [{_pct(lo)}, {_pct(hi)}] "
-                     f"| {_pct(v['fallen_rate'])} | {v['J_cvar_0.8']:.3g} | | |")  # fmt: skip
+                     f"| {_pct(v['fallen_rate'])} | {v['J_cvar_0.8']:.3g} | {_fmt(f5.get('settling_time'))} "
+                     f"| {_fmt(f5.get('peak_abs_u'))} |")  # fmt: skip
     if any("generalise" in r for r in result["runs"]):
         lines += ["", "Second held-out distribution (perturb30: q(0) in [-pi/3, pi/3]^2, nominal initial estimates):", "",
                   "| method | seed | n | settled [95 %] | fallen |", "|---|---|---|---|---|"]  # fmt: skip

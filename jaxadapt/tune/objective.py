@@ -20,7 +20,7 @@ cap + w_fall, a large but finite number with a finite gradient.
 The batch aggregate is the mean of J or CVaR_alpha (the mean of the worst
 ceil((1 - alpha) N) costs). Added to it, with weight `certificate_weight`:
 
-    J_cert = mean over rollouts of cap tanh(C / cap),  C = (1/T) int_0^{t_f} max(0, -margin(t)) dt
+    J_cert = mean over rollouts of cap S(C / cap),  C = (1/T) int_0^{t_f} max(0, -margin(t)) dt
 
 with margin(t) the left side of (35). D = P^-1 C^T never enters the simulated
 loop, so Q and mu (and D with them) reach the loss *only* through J_cert: their
@@ -206,11 +206,11 @@ def batch_loss(
     """(loss, per-rollout parts): aggregate(J) + certificate_weight mean(J_cert), on
     the engine (`jax.grad` needs the integrator's fixed step `dt`: lockstep).
 
-    Each rollout's J_cert enters bounded, as cap tanh(J_cert / cap) (cap = `cost_cap`):
-    a rollout on its way to a fall violates (35) by orders of magnitude (J_cert 1.5e5
-    seen), and unbounded it would outweigh the whole batch's J in value and gradient.
-    With a zero weight the term is dropped (not 0 x inf = NaN)."""
+    Each rollout's J_cert enters saturated like J, as cap S(J_cert / cap): a rollout on
+    its way to a fall violates (35) by orders of magnitude (J_cert 1.5e5 seen), and
+    unsaturated it would outweigh the whole batch's J in value and gradient. With a
+    zero weight the term is dropped (not 0 x inf = NaN)."""
     parts = _rollouts(tunable, batch, ts, integrator, lambda d: cost_reducer(d, ts, objective), switch)
-    w, cap = objective.certificate_weight, objective.cost_cap
-    penalty = jnp.where(w > 0, w * jnp.mean(cap * jnp.tanh(parts["certificate"] / cap)), 0.0)
+    w = objective.certificate_weight
+    penalty = jnp.where(w > 0, w * jnp.mean(objective.saturate(parts["certificate"])), 0.0)
     return aggregate(parts["cost"], objective.cvar_alpha) + penalty, parts
