@@ -332,7 +332,7 @@ def test_seconds_budget_stops_at_the_first_step_past_it(tmp_path):
     problem = load_problem(_tiny(tmp_path, "random", "true", extra, size=8))
     with pytest.MonkeyPatch.context() as mp:
         count = _Count(mp)
-        result = search.search(problem, tmp_path / "run", progress=False)
+        result = search.search(problem, tmp_path / "run", progress=True)  # the bar's last step overruns
     b = result.budget
     assert b["budget"] == "seconds" and b["seconds"] >= 0.2
     assert b["seconds"] - result.history[-1]["seconds"] < 0.2  # no step started after the budget was spent

@@ -280,7 +280,8 @@ def search(problem: Problem, out, *, resume: bool = False, progress: bool = True
             atomic_write(out / HISTORY, lambda tmp: Path(tmp).write_text(_csv_text(state["history"])))
             if bar is not None:
                 bar.set_postfix(loss=f"{row['loss']:.4g}", fallen=f"{row['fallen']:.2f}")
-                bar.update(1 if _steps(problem) is not None else row["seconds"])
+                # the last step may overrun a time budget; tqdm drops a total that n passes
+                bar.update(1 if _steps(problem) is not None else min(row["seconds"], bar.total - bar.n))
             if callback is not None:
                 callback(row["iteration"], row)
     finally:
