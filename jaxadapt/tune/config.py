@@ -304,6 +304,12 @@ def _search(get, pc: dict, bc: dict, dimension: int) -> dict:
     return sc
 
 
+#: reverse mode in the vmap layout keeps about this many state-sized residuals per
+#: rollout and step (measured: 11.3 GB peak for 1024 rollouts x 1000 RK4 steps of the
+#: arm's 64-float state, 22 states' worth; benchmarks/results/commands.md)
+VMAP_RESIDUALS = 24
+
+
 def check_tune_memory(cfg: dict, base: Scenario) -> None:
     """Refuse a training batch (every rollout keeps its state at every step for
     reverse mode, `jaxadapt.engine.simulate_lockstep`) or a validation chunk above
@@ -315,9 +321,11 @@ def check_tune_memory(cfg: dict, base: Scenario) -> None:
     trace = limits.trace_size(n, m)
     count = limits.save_count(oc["t1"], oc["save_dt"], "[objective] t1, save_dt")
     # reverse mode through the engine's lockstep steps keeps every step's input state
-    # (and every saved time's), and holds one state-sized cotangent per rollout
+    # (and every saved time's), and holds one state-sized cotangent per rollout; the
+    # vmap layout keeps each step's residuals too
     steps = int(round(oc["t1"] / ic["dt"]))
-    train_bytes = b["size"] * ((steps + count + 2) * state + 2 * count * trace) * limits.ITEM
+    per_step = state * (VMAP_RESIDUALS if ic["batching"] == "vmap" else 1)
+    train_bytes = b["size"] * ((steps + count + 2) * per_step + 2 * count * trace) * limits.ITEM
     limits.check_memory(train_bytes, f"a training batch ({b['size']} rollouts x {steps:,} steps of dt)",
                         "[batch] size, [integrator] dt")
     count = limits.save_count(vc["t1"], oc["save_dt"], "[validate] t1, [objective] save_dt")
