@@ -232,7 +232,12 @@ def markdown(res: dict) -> str:
         extra = f" (extrapolated to {s['rollouts']}: {r['extrapolated_wall_s']:.0f} s)" if "extrapolated_wall_s" in r else ""
         lines.append(f"| {r['command']} | {r['rollouts']} | {r['wall_s']:.1f}{extra} | {r['rollouts'] / r['wall_s']:.0f} |")
     lines += ["", f"Speed-up of the engine over `--engine diffrax`: {s['speedup_cold']:.1f}x (cold cache), "
-              f"{s['speedup_warm']:.1f}x (warm cache).", ""]  # fmt: skip
+              f"{s['speedup_warm']:.1f}x (warm cache)."]  # fmt: skip
+    if any("extrapolated_wall_s" in r for r in s["rows"]):
+        lines += ["The reference's time is its whole wall time scaled linearly, compilation included, so it "
+                  "overstates the reference by up to (scale - 1) x its compile time: the speed-ups are upper "
+                  "bounds by that much."]  # fmt: skip
+    lines += [""]
     m = res["metrics"]
     lines += ["## Metrics inside the engine", "", "| engine | N | lanes | compile s | wall s | us / rollout-step |",
               "|---|---|---|---|---|---|"]  # fmt: skip
