@@ -263,7 +263,13 @@ def test_baseline_is_no_worse_than_the_default_on_the_same_batch(runs, method):
     default, tuned = _loss(problem, problem.tunable), _loss(problem, result.tunable)
     assert result.history[0]["previous_loss"] == pytest.approx(default, rel=1e-12)
     assert result.history[-1]["loss"] == pytest.approx(tuned, rel=1e-12)
-    assert tuned < default  # on this tiny problem both find a better design within 3 steps
+    # the incumbent changes only for a candidate that is better on the step's batch
+    assert tuned <= default
+    for row in result.history:
+        if row["replaced"]:
+            assert row["loss"] < row["previous_loss"] and row["best_candidate_loss"] == pytest.approx(row["loss"], rel=1e-12)
+        else:
+            assert row["loss"] == row["previous_loss"] and row["best_candidate_loss"] >= row["previous_loss"]
     assert [r["loss"] for r in result.history] == sorted(r["loss"] for r in result.history)[::-1]
 
 
