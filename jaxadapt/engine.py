@@ -400,8 +400,9 @@ def simulate_lockstep(
     times only and recomputes the k steps in between (one more forward pass).
 
     `layout="vmap"` evaluates the same per-rollout pieces with `jax.vmap` instead of
-    unrolled: several times slower to run, but it compiles in seconds where the
-    unrolled reverse mode takes minutes (tests use it; benchmarks/README.md). A rollout that the divergence test
+    unrolled. In reverse mode it is the faster of the two here, to compile and to run
+    (docs/tuning.md: 60 s against 12 min, 21 s against 302 s per gradient of 512
+    rollouts of 10 s); tuning uses it by default. A rollout that the divergence test
     stops is frozen from that step on (its state, and so its gradient, stays that
     of the stop); neither the stop state nor later saved times are folded. A step
     whose result is not finite is not taken: the rollout stops at the state before it.

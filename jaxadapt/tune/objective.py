@@ -14,7 +14,7 @@ a rollout heading for a fall steers the gradient only through J_track: tanh's
 derivative vanishes like exp(-2 J / cap) there, log1p's like cap / J.
 
 where t_f is where the solve stopped (T, or the fall: the core's terminating
-event ends the solve there). A falling arm therefore costs at most
+event ends the solve there). With tanh a falling arm therefore costs at most
 cap + w_fall, a large but finite number with a finite gradient.
 
 The batch aggregate is the mean of J or CVaR_alpha (the mean of the worst
