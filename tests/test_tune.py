@@ -355,6 +355,21 @@ def test_cli_writes_a_loadable_tuned_scenario(tune_file, problem, tmp_path):
         ({"tunable": {"reference_poles": [-1.0, -2.0, -3.0, 1.0]}}, "[tunable] reference_poles"),
         ({"tunable": {"observer_poles": [-2.0, -3.0, -3.0, -3.0]}}, "[tunable] observer_poles: [-2.0, -3.0, -3.0, -3.0] do not"),
         ({"objective": {"saturation": "clip"}}, "[objective] saturation: must be one of ['tanh', 'log']"),
+        # the full leaves and the baselines (test_tune_search.py)
+        ({"tunable": {"train": ["G0_full", "observer_poles"]}}, "[tunable] train: G0_full replaces observer_poles"),
+        ({"tunable": {"train": ["A_m_full", "reference_poles"]}}, "A_m_full replaces reference_poles"),
+        ({"tunable": {"train": ["G0_full", "poles"]}}, "[tunable] train: unknown leaf 'poles'"),
+        (
+            {"tunable": {"train": ["G0_full"], "hurwitz_margin": 3.5}},
+            "[tunable] observer_poles: [-3.0, -4.0, -5.0, -6.0] must all lie below",
+        ),
+        ({"tunable": {"hurwitz_margin": 0.0}}, "[tunable] hurwitz_margin"),
+        ({"optimizer": {"method": "sgd"}}, "[optimizer] method"),
+        ({"optimizer": {"method": "cmaes"}, "search": {"rollouts": 10}}, "[search] rollouts: 10 is less than one step"),
+        ({"search": {"budget": "seconds"}}, "[search] seconds: required"),
+        ({"optimizer": {"method": "cmaes"}, "search": {"population": 1}}, "[search] population"),
+        ({"search": {"batch_size": 0}}, "[search] batch_size"),
+        ({"search": {"budgets": 1}}, "[search] budgets: unknown key"),
     ],
 )
 def test_tune_file_errors_name_the_field(patch, message):

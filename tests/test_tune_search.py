@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from jaxadapt.design import matching_gain
-from jaxadapt.scenario import ScenarioError, load
+from jaxadapt.scenario import load
 from jaxadapt.tune import cli, search
 from jaxadapt.tune.config import from_dict, load_problem
 from jaxadapt.tune.hurwitz import EPS, full_observer_gain
@@ -132,34 +132,6 @@ def test_margin_below_the_default_poles_is_required(base):
         ValueError, match=r"reference_poles: \[-3.0, -3.0, -3.0, -3.0\] must all lie below -hurwitz_margin = -3.5"
     ):
         tunable_from_scenario(base, OBSERVER, REFERENCE, full=("A_m_full",), margin=3.5)
-
-
-@pytest.mark.parametrize(
-    "patch, message",
-    [
-        ({"tunable": {"train": ["G0_full", "observer_poles"]}}, "[tunable] train: G0_full replaces observer_poles"),
-        ({"tunable": {"train": ["A_m_full", "reference_poles"]}}, "A_m_full replaces reference_poles"),
-        ({"tunable": {"train": ["G0_full", "poles"]}}, "[tunable] train: unknown leaf 'poles'"),
-        (
-            {"tunable": {"train": ["G0_full"], "hurwitz_margin": 3.5}},
-            "[tunable] observer_poles: [-3.0, -4.0, -5.0, -6.0] must all lie below",
-        ),
-        ({"tunable": {"hurwitz_margin": 0.0}}, "[tunable] hurwitz_margin"),
-        ({"optimizer": {"method": "sgd"}}, "[optimizer] method"),
-        ({"optimizer": {"method": "cmaes"}, "search": {"rollouts": 10}}, "[search] rollouts: 10 is less than one step"),
-        ({"search": {"budget": "seconds"}}, "[search] seconds: required"),
-        ({"optimizer": {"method": "cmaes"}, "search": {"population": 1}}, "[search] population"),
-        ({"search": {"batch_size": 0}}, "[search] batch_size"),
-        ({"search": {"budgets": 1}}, "[search] budgets: unknown key"),
-    ],
-)
-def test_tune_file_errors_name_the_field(patch, message):
-    raw = {"problem": {"base": str(BASE)}, "batch": {"seed": 5}}
-    for section, values in patch.items():
-        raw.setdefault(section, {}).update(values)
-    with pytest.raises(ScenarioError) as e:
-        from_dict(raw)
-    assert message in str(e.value)
 
 
 def test_tune_file_trains_the_full_leaves():

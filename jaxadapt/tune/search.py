@@ -39,7 +39,6 @@ continues exactly where the run stopped (the same batches, the same draws).
 import hashlib
 import os
 import pickle
-import sys
 import time
 from pathlib import Path
 
@@ -50,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ..files import atomic_write, write_bytes
+from ..files import atomic_write
 from .config import Problem
 from .objective import batch_loss, make_batch
 from .params import Tunable
@@ -63,6 +62,8 @@ from .train import (
     batch_summary,
     check_fresh,
     constants,
+    rotate_write,
+    set_aside,
 )
 
 
@@ -141,9 +142,7 @@ def _save(out: Path, state: dict) -> None:
     """search.pkl behind its sha256, the one it replaces kept as search.prev.pkl."""
     payload = pickle.dumps(state)
     blob = hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload
-    if (out / SEARCH_CHECKPOINT).exists():
-        os.replace(out / SEARCH_CHECKPOINT, out / SEARCH_PREVIOUS)
-    write_bytes(out / SEARCH_CHECKPOINT, blob)
+    rotate_write(out / SEARCH_CHECKPOINT, out / SEARCH_PREVIOUS, blob)
 
 
 def _read(path: Path) -> dict | None:
@@ -151,9 +150,7 @@ def _read(path: Path) -> dict | None:
     set aside as NAME.damaged, as train.py does)."""
     digest, _, payload = path.read_bytes().partition(b"\n")
     if hashlib.sha256(payload).hexdigest().encode() != digest:
-        print(f"jaxadapt: {path}: damaged, its contents do not match their sha256; set aside as {path.name}.damaged",
-              file=sys.stderr, flush=True)  # fmt: skip
-        os.replace(path, path.with_name(f"{path.name}.damaged"))
+        set_aside(path, "its contents do not match their sha256")
         return None
     return pickle.loads(payload)
 

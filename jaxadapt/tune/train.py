@@ -119,6 +119,21 @@ def batch_summary(parts: dict) -> dict:
     }
 
 
+def rotate_write(latest: Path, previous: Path, blob: bytes) -> None:
+    """`latest` := blob, atomically, the file it replaces kept as `previous`: at every
+    moment at least one complete checkpoint exists (the gradient's and the searches')."""
+    if latest.exists():
+        os.replace(latest, previous)
+    write_bytes(latest, blob)
+
+
+def set_aside(path: Path, why: str) -> None:
+    """Say that a checkpoint is damaged and rename it NAME.damaged: never rotated into
+    the previous one, never read again."""
+    print(f"jaxadapt: {path}: damaged, {why}; set aside as {path.name}.damaged", file=sys.stderr, flush=True)
+    os.replace(path, path.with_name(f"{path.name}.damaged"))
+
+
 class CheckpointError(ScenarioError):
     """A tuning folder's checkpoint is refused (another problem, or not asked to resume)."""
 
@@ -162,10 +177,7 @@ def _save_checkpoint(out: Path, problem: Problem, iteration: int, params, opt_st
     data["fingerprint"] = np.array(problem.fingerprint)
     data["history"] = np.array(_csv_text(history))
     data["sha256"] = np.array(_digest(data))
-    blob = npz_bytes(data)
-    if (out / CHECKPOINT).exists():
-        os.replace(out / CHECKPOINT, out / PREVIOUS)
-    write_bytes(out / CHECKPOINT, blob)
+    rotate_write(out / CHECKPOINT, out / PREVIOUS, npz_bytes(data))
 
 
 def _read_checkpoint(path: Path) -> dict:
@@ -192,8 +204,7 @@ def _load_latest(out: Path, problem: Problem, params, opt_state):
             data = _read_checkpoint(path)
         except _Damaged as e:
             damaged = True
-            print(f"jaxadapt: {path}: damaged, {e}; set aside as {name}.damaged", file=sys.stderr, flush=True)
-            os.replace(path, out / f"{name}.damaged")  # never rotated into PREVIOUS, never read again
+            set_aside(path, str(e))
             continue
         if damaged:
             print(f"jaxadapt: resuming from the previous checkpoint, {path}", file=sys.stderr, flush=True)
