@@ -20,6 +20,7 @@ from jaxadapt.run import run
 from jaxadapt.scenario import ScenarioError, from_dict
 from jaxadapt.sweep import (
     ResumeError,
+    Runner,
     Store,
     draw,
     from_spec_dict,
@@ -313,6 +314,11 @@ def test_grid_sweep_summary_and_plots(tmp_path):
         lo, hi = g["success_wilson95"]
         assert lo <= g["success_rate"] <= hi
     assert {p["case"] for p in on_disk["paired"]} == {"nominal", "perturbed"}
+    # the cases differ in their base arm only: one compiled program per controller
+    runner = Runner(spec)
+    for controller in ("adaptive", "frozen"):
+        assert runner.engine_program(spec.cases[0], controller) is runner.engine_program(spec.cases[1], controller)
+    assert runner.engine_program(spec.cases[0], "adaptive") is not runner.engine_program(spec.cases[0], "frozen")
     for name in ("basin", "histograms", "success_by_case"):
         png = tmp_path / "out" / "plots" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

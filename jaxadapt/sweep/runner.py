@@ -207,16 +207,22 @@ class Runner:
         values = jax.tree_util.tree_map(lambda x: x[: len(indices)], drawn.values)
         return {"index": indices, **values, **rows}
 
-    def _engine_chunk(self, case: Case, controller: str, indices, on_block) -> dict:
-        indices = np.asarray(indices)
-        drawn = self.draw(case, indices)
+    def engine_program(self, case: Case, controller: str):
+        """The compiled engine program of a case and controller. It puts each lane's
+        plant in the template's place, so only the plant's structure is compiled in:
+        cases that differ in their base arm alone share one program."""
         sc = case.scenario
         design = controller_design(sc.design, controller)
         ts = np.asarray(sc.ts)
-        template = make_loop(sc.plant, design)
+        template = make_loop(jax.tree_util.tree_map(np.ones_like, sc.plant), design)
         reducer = summary_reducer(design, ts)
-        program = _engine_program(sc.integrator, self.mesh, self.spec.lanes, tuple(ts.tolist()),
-                                  _Constants((template, reducer)))  # fmt: skip
+        return _engine_program(sc.integrator, self.mesh, self.spec.lanes, tuple(ts.tolist()),
+                               _Constants((template, reducer)))  # fmt: skip
+
+    def _engine_chunk(self, case: Case, controller: str, indices, on_block) -> dict:
+        indices = np.asarray(indices)
+        drawn = self.draw(case, indices)
+        program = self.engine_program(case, controller)
         d, q = len(self.devices), self.device_block
         rows = []
         for start in range(0, len(indices), d * q):
