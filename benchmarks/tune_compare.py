@@ -17,8 +17,12 @@ Budget (`--budget`):
   others); the searches' compile is not charged either. So the gradient runs first.
 
 Then each tuned scenario is simulated on the paper's fig5 scenario (settling time,
-peak torque), and `--generalise` runs `jaxadapt sweep` of a perturb30 copy (n
-rollouts per controller) on it: a distribution it was not trained on.
+peak torque). Two optional `jaxadapt sweep` studies run on every tuned file, on the
+defaults, and on each `--design NAME=scenario.toml` (any point of the searched space):
+- `--generalise N`: a perturb30 copy (N rollouts), a distribution tuning never saw;
+- `--failure-map N`: the tune file's own distribution ([batch]: q(0) box, arm +-p %,
+  initial-estimate spreads) over the validation horizon, N rollouts; its rows say where
+  the failures sit: success by thirds of every sampled column.
 Writes DIR/compare.json and DIR/compare.md (the table of docs/tuning.md).
 """
 
@@ -100,6 +104,9 @@ def main(argv=None) -> int:
     p.add_argument("--budget", choices=("seconds", "rollouts"), default="seconds")
     p.add_argument("--search-batch", type=int, default=64, help="[search] batch_size of the baselines")
     p.add_argument("--generalise", type=int, default=0, help="n per controller of a perturb30 sweep on each tuned file")
+    p.add_argument("--failure-map", type=int, default=0, help="n of a sweep of the tune distribution on each tuned file")
+    p.add_argument("--design", action="append", default=[], metavar="NAME=SCENARIO.toml",
+                   help="a hand-picked design evaluated in the sweeps beside the defaults")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a value of the tune file (TOML syntax), e.g. --set batch.size=128")
     a = p.parse_args(argv)
@@ -130,35 +137,82 @@ def main(argv=None) -> int:
             report = json.loads((folder / "validation.json").read_text())
             row = {"method": method, "seed": seed, "budget": report["budget"], "rows": report["rows"],
                    "fig5": fig5_price(folder / "tuned.toml", folder, log)}  # fmt: skip
-            if a.generalise:
-                row["generalise"] = generalise(folder, a.generalise, log)
+            sweeps(row, folder / "tuned.toml", folder, raw, a, log)
             rows.append(row)
     base = (src.parent / raw["problem"]["base"]).resolve()
     result = {"file": str(src), "overrides": a.set, "budget": a.budget, "search_batch": a.search_batch, "runs": rows,
-              "default_fig5": fig5_price(base, out, out / "defaults.log")}  # fmt: skip
+              "default_fig5": fig5_price(base, out, out / "defaults.log"), "designs": []}  # fmt: skip
+    for name, scenario in [("defaults", base)] + [tuple(d.split("=", 1)) for d in a.design]:
+        folder = out / f"design-{name}"
+        folder.mkdir(exist_ok=True)
+        design = {"method": name, "seed": "-"}
+        sweeps(design, Path(scenario).resolve(), folder, raw, a, out / f"design-{name}.log")
+        result["designs"].append(design)
     (out / "compare.json").write_text(json.dumps(result, indent=2, default=float))
     (out / "compare.md").write_text(markdown(result))
     print(markdown(result))
     return 0
 
 
-def generalise(folder: Path, n: int, log: Path) -> dict:
-    """`jaxadapt sweep` of perturb30 (q(0) in [-pi/3, pi/3]^2, arm +-30 %, nominal
-    initial estimates; n per controller) with the tuned file as its base."""
-    raw = tomllib.loads((REPO / "sweeps" / "perturb30.toml").read_text())
-    raw["sweep"]["base"] = str((folder / "tuned.toml").resolve())
-    raw["sweep"]["n"] = n
-    raw["sweep"]["controllers"] = ["adaptive"]
-    raw["sweep"]["chunk"] = min(n, raw["sweep"]["chunk"])
-    path = write_toml(raw, folder / "perturb30_tuned.toml")
-    sweep_out = folder / "perturb30"
+def sweeps(row: dict, scenario: Path, folder: Path, tune_raw: dict, a, log: Path) -> None:
+    if a.generalise:
+        row["generalise"] = generalise(scenario, folder, a.generalise, log)
+    if a.failure_map:
+        row["failure_map"] = failure_map(scenario, folder, tune_raw, a.failure_map, log)
+
+
+def _sweep(raw: dict, scenario: Path, folder: Path, name: str, n: int, log: Path) -> tuple[dict, Path]:
+    raw["sweep"].update(base=str(scenario), n=n, controllers=["adaptive"], chunk=min(n, 500))
+    path = write_toml(raw, folder / f"{name}.toml")
+    sweep_out = folder / name
     if not (sweep_out / "summary.json").exists():
         resume = ["--resume"] if sweep_out.exists() else []
         run(["sweep", str(path), "--out", str(sweep_out), *resume], log)
-    groups = json.loads((sweep_out / "summary.json").read_text())["groups"]
-    g = groups[0]
-    return {"n": g["n"], "success_rate": g["success_rate"], "success_wilson95": g["success_wilson95"],
-            "fallen": g["status"].get("diverged", 0) / g["n"]}  # fmt: skip
+    g = json.loads((sweep_out / "summary.json").read_text())["groups"][0]
+    summary = {"n": g["n"], "success_rate": g["success_rate"], "success_wilson95": g["success_wilson95"],
+               "fallen": g["status"].get("diverged", 0) / g["n"]}  # fmt: skip
+    return summary, sweep_out
+
+
+def generalise(scenario: Path, folder: Path, n: int, log: Path) -> dict:
+    """`jaxadapt sweep` of perturb30 (q(0) in [-pi/3, pi/3]^2, arm +-30 %, nominal
+    initial estimates; n rollouts) on the scenario's constants."""
+    raw = tomllib.loads((REPO / "sweeps" / "perturb30.toml").read_text())
+    return _sweep(raw, scenario, folder, "perturb30", n, log)[0]
+
+
+#: the sampled columns of a sweep's table that the failure map bins
+MAP_COLUMNS = ("q1_0", "q2_0", "L1", "L2", "M1", "M2", "dB_hat0", "dG_hat0")
+
+
+def failure_map(scenario: Path, folder: Path, tune_raw: dict, n: int, log: Path) -> dict:
+    """`jaxadapt sweep` of the tune file's training distribution over its validation
+    horizon, and the success rate in each third (by quantile) of every sampled column."""
+    import numpy as np
+
+    from jaxadapt.sweep.store import read_table
+
+    b, v = tune_raw["batch"], tune_raw.get("validate", {})
+    raw = {
+        "sweep": {"seed": 4242, "title": "tune distribution"},
+        "sample": {"q0": "uniform", "q0_low": b["q0_low"], "q0_high": b["q0_high"], "percent": 100 * b["perturb"],
+                   "spread_B_hat": b["spread_B_hat"], "spread_G_hat": b["spread_G_hat"], "spread_K": b["spread_K"]},
+        "scenario": {"simulation": {"t1": v.get("t1", 20.0)}},
+    }  # fmt: skip
+    summary, sweep_out = _sweep(raw, scenario, folder, "tune_distribution", n, log)
+    rows = read_table(sweep_out / "rollouts.csv")
+    ok = rows["settled"] & (rows["status"] == "ok")
+    bins = {}
+    for key in MAP_COLUMNS:
+        x = rows[key]
+        if np.ptp(x) == 0:
+            continue
+        edges = np.quantile(x, [0, 1 / 3, 2 / 3, 1])
+        third = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, 2)
+        bins[key] = {"edges": edges.tolist(), "settled": [float(ok[third == k].mean()) for k in range(3)],
+                     "fallen": [float((rows["status"][third == k] == "diverged").mean()) for k in range(3)]}  # fmt: skip
+    summary["thirds"] = bins
+    return summary
 
 
 def _pct(x):
@@ -198,15 +252,31 @@ def markdown(result: dict) -> str:
         lines.append(f"| defaults ({switch}) | - | - | - | {_pct(v['success_rate'])} [{_pct(lo)}, {_pct(hi)}] "
                      f"| {_pct(v['fallen_rate'])} | {v['J_cvar_0.8']:.3g} | {_fmt(f5.get('settling_time'))} "
                      f"| {_fmt(f5.get('peak_abs_u'))} |")  # fmt: skip
-    if any("generalise" in r for r in result["runs"]):
-        lines += ["", "Second held-out distribution (perturb30: q(0) in [-pi/3, pi/3]^2, nominal initial estimates):", "",
-                  "| method | seed | n | settled [95 %] | fallen |", "|---|---|---|---|---|"]  # fmt: skip
-        for r in result["runs"]:
-            g = r.get("generalise")
-            if g:
-                lo, hi = g["success_wilson95"]
-                lines.append(f"| {r['method']} | {r['seed']} | {g['n']} | {_pct(g['success_rate'])} [{_pct(lo)}, "
-                             f"{_pct(hi)}] | {_pct(g['fallen'])} |")  # fmt: skip
+    every = result["runs"] + result.get("designs", [])
+    if any("generalise" in r or "failure_map" in r for r in every):
+        lines += ["", "`jaxadapt sweep` on each design: the tune distribution over the validation horizon (a fresh "
+                  "seed), and perturb30 (q(0) in [-pi/3, pi/3]^2, nominal initial estimates), never trained on:", "",
+                  "| design | seed | tune distribution: n | settled [95 %] | fallen | perturb30: n | settled [95 %] "
+                  "| fallen |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r in every:
+            cells = []
+            for key in ("failure_map", "generalise"):
+                g = r.get(key)
+                if g:
+                    lo, hi = g["success_wilson95"]
+                    cells += [str(g["n"]), f"{_pct(g['success_rate'])} [{_pct(lo)}, {_pct(hi)}]", _pct(g["fallen"])]
+                else:
+                    cells += ["-", "-", "-"]
+            lines.append(f"| {r['method']} | {r['seed']} | " + " | ".join(cells) + " |")
+    maps = [r for r in every if "failure_map" in r]
+    if maps:
+        lines += ["", "Where the failures sit (tune distribution): settled % in the low / middle / high third of "
+                  "each sampled column (dB_hat0, dG_hat0: the initial estimates' relative error):", "",
+                  "| design | seed | " + " | ".join(MAP_COLUMNS) + " |", "|---|---|" + "---|" * len(MAP_COLUMNS)]  # fmt: skip
+        for r in maps:
+            t = r["failure_map"]["thirds"]
+            cells = [" / ".join(f"{100 * x:.0f}" for x in t[k]["settled"]) if k in t else "-" for k in MAP_COLUMNS]
+            lines.append(f"| {r['method']} | {r['seed']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -225,20 +225,30 @@ def test_gradient_matches_central_differences(problem, batch):
         assert abs(ad - fd) <= 1e-4 * abs(fd), f"{name}: AD {ad:.10g} vs FD {fd:.10g}"
 
 
-def test_gradient_with_a_falling_rollout_matches_central_differences(problem, batch):
+@pytest.mark.parametrize("barrier_weight", [0.0, 10.0])
+def test_gradient_with_a_falling_rollout_matches_central_differences(problem, batch, barrier_weight):
     """One rollout starts far out and falls (stopped early, frozen): the batch gradient
-    stays finite and matches finite differences; the fallen rollout is data."""
+    stays finite and matches finite differences; the fallen rollout is data. With the
+    barrier on, the fallen rollout's approach to the fall adds to the loss and to its
+    gradient (weights are data: the same compiled program)."""
     tunable = _off_default(problem)
     plant0 = batch.initial.plant.at[0].set(jnp.array([1.9, -1.9, 0.0, 0.0]))
     fell = batch._replace(initial=batch.initial._replace(plant=plant0))
-    loss, parts, grads = _evaluate(problem, tunable, fell)
+    objective = eqx.tree_at(lambda o: o.barrier_weight, problem.objective, jnp.asarray(barrier_weight))
+    loss, parts, grads = _evaluate(problem, tunable, fell, objective)
     assert list(parts["status"]) == [1, 0, 0] and parts["t_final"][0] < 1.45 and parts["fall"][0] > 0
+    # only the rollout past barrier_angle = 1 rad pays the barrier, at most (pi - 1)^2 t_f / T
+    assert parts["barrier"][0] > 0 and np.all(parts["barrier"][1:] == 0)
+    assert parts["barrier"][0] <= (np.pi - 1) ** 2 * parts["t_final"][0] / 1.5
+    if barrier_weight:
+        plain = _evaluate(problem, tunable, fell)
+        assert loss == pytest.approx(plain[0] + barrier_weight * parts["barrier"][0] / 3, rel=1e-12)
     h = 1e-5
     for name in ("observer_poles", "reference_poles", "gamma_k", "K_offset"):
         leaf = getattr(tunable, name)
         v = jax.random.normal(jax.random.PRNGKey(len(name)), jnp.shape(leaf))
         shifted = lambda s: eqx.tree_at(lambda t: getattr(t, name), tunable, leaf + s * v)  # noqa: E731
-        fd = (_evaluate(problem, shifted(h), fell)[0] - _evaluate(problem, shifted(-h), fell)[0]) / (2 * h)
+        fd = (_evaluate(problem, shifted(h), fell, objective)[0] - _evaluate(problem, shifted(-h), fell, objective)[0]) / (2 * h)
         ad = float(jnp.sum(getattr(grads, name) * v))
         assert np.isfinite(ad) and abs(ad) > 1e-8, name
         assert abs(ad - fd) <= 1e-4 * abs(fd), f"{name}: AD {ad:.10g} vs FD {fd:.10g}"
@@ -355,6 +365,8 @@ def test_cli_writes_a_loadable_tuned_scenario(tune_file, problem, tmp_path):
         ({"tunable": {"reference_poles": [-1.0, -2.0, -3.0, 1.0]}}, "[tunable] reference_poles"),
         ({"tunable": {"observer_poles": [-2.0, -3.0, -3.0, -3.0]}}, "[tunable] observer_poles: [-2.0, -3.0, -3.0, -3.0] do not"),
         ({"objective": {"saturation": "clip"}}, "[objective] saturation: must be one of ['tanh', 'log']"),
+        ({"objective": {"barrier_angle": 0.0}}, "[objective] barrier_angle"),
+        ({"objective": {"barrier_weight": -1.0}}, "[objective] barrier_weight"),
         # the full leaves and the baselines (test_tune_search.py)
         ({"tunable": {"train": ["G0_full", "observer_poles"]}}, "[tunable] train: G0_full replaces observer_poles"),
         ({"tunable": {"train": ["A_m_full", "reference_poles"]}}, "A_m_full replaces reference_poles"),

@@ -42,6 +42,7 @@ SCHEMA: dict[str, dict[str, Any]] = {
     "objective": {
         "t1": 10.0, "save_dt": 0.05, "rho": 1e-4, "cvar_alpha": 0.0, "settle_weight": 1.0, "settle_tol": 0.05,
         "settle_window": 0.2, "fall_weight": 10.0, "cost_cap": 10.0, "certificate_weight": 0.0, "saturation": "tanh",
+        "barrier_weight": 0.0, "barrier_angle": 1.0,
     },
     "integrator": {
         "solver": "rk4", "rtol": 1e-6, "atol": 1e-8, "dt": 0.01, "max_steps": 4000, "y_max": math.pi,
@@ -216,9 +217,9 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     if abs(per_t1 - round(per_t1)) > 1e-9 * per_t1:
         raise ScenarioError(f"[objective] t1: must be a whole number of save_dt = {oc['save_dt']:g}, got {oc['t1']:g}")
     oc["cvar_alpha"] = _number(get("objective", "cvar_alpha"), "[objective] cvar_alpha", nonnegative=True, below=1.0)
-    for key in ("rho", "settle_weight", "fall_weight", "certificate_weight"):
+    for key in ("rho", "settle_weight", "fall_weight", "certificate_weight", "barrier_weight"):
         oc[key] = _number(get("objective", key), f"[objective] {key}", nonnegative=True)
-    for key in ("settle_tol", "cost_cap"):
+    for key in ("settle_tol", "cost_cap", "barrier_angle"):
         oc[key] = _number(get("objective", key), f"[objective] {key}", positive=True)
     oc["settle_window"] = _number(get("objective", "settle_window"), "[objective] settle_window", positive=True)
     if oc["settle_window"] > 1:

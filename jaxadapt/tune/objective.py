@@ -6,12 +6,16 @@ Per rollout, over the horizon [0, T] (trapezoid on the saved grid):
     J_track  = int_0^{t_f} (y^T y + rho u^T u) dt
     J_settle = mean over the last `settle_window` T of z / (1 + z),  z = |y|^2 / tol^2
                (an entry after a fall counts as 1)
-    J        = cap S((J_track + w_settle J_settle) / cap) + w_fall (T - t_f) / T
+    J_bar    = (1/T) int_0^{t_f} max(0, max_i |y_i| - a)^2 dt
+    J        = cap S((J_track + w_settle J_settle) / cap) + w_fall (T - t_f) / T + w_bar J_bar
 
 with S = tanh (`saturation = "tanh"`, bounded by 1) or S = log1p (`"log"`, unbounded
 but slow). The fall term is piecewise constant in the constants (zero gradient), so
 a rollout heading for a fall steers the gradient only through J_track: tanh's
-derivative vanishes like exp(-2 J / cap) there, log1p's like cap / J.
+derivative vanishes like exp(-2 J / cap) there, log1p's like cap / J. The barrier
+J_bar (`barrier_weight` w_bar, off by default; `barrier_angle` a, rad) is the
+differentiable surrogate of not falling: unsaturated, it is positive only while an
+output is past a, so its gradient is that of keeping the approach to a fall low.
 
 where t_f is where the solve stopped (T, or the fall: the core's terminating
 event ends the solve there). With tanh a falling arm therefore costs at most
@@ -63,6 +67,8 @@ class Objective(eqx.Module):
     fall_weight: Array = _weight(10.0)
     cost_cap: Array = _weight(10.0)
     certificate_weight: Array = _weight(0.0)
+    barrier_weight: Array = _weight(0.0)
+    barrier_angle: Array = _weight(1.0)
     cvar_alpha: float = eqx.field(static=True, default=0.0)
     saturation: str = eqx.field(static=True, default="tanh")
 
@@ -73,10 +79,10 @@ class Objective(eqx.Module):
     def __check_init__(self):
         if self.saturation not in SATURATIONS:
             raise ValueError(f"saturation: must be one of {SATURATIONS}, got {self.saturation!r}")
-        for name in ("rho", "settle_weight", "fall_weight", "certificate_weight"):
+        for name in ("rho", "settle_weight", "fall_weight", "certificate_weight", "barrier_weight"):
             if not float(getattr(self, name)) >= 0:
                 raise ValueError(f"{name}: must be non-negative, got {getattr(self, name)}")
-        for name in ("settle_tol", "cost_cap"):
+        for name in ("settle_tol", "cost_cap", "barrier_angle"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
         if not 0 <= self.cvar_alpha < 1:
@@ -111,8 +117,10 @@ class CostAccumulator(NamedTuple):
     t_prev: Scalar
     f_prev: Scalar  # y'y + rho u'u at t_prev
     c_prev: Scalar  # max(0, -margin) at t_prev
+    b_prev: Scalar  # max(0, max|y| - barrier_angle)^2 at t_prev
     track: Scalar
     certificate: Scalar
+    barrier: Scalar
     settle: Scalar  # sum over the settle window of z / (1 + z)
 
 
@@ -128,7 +136,7 @@ class CostReducer(AbstractReducer):
 
     def start(self, loop, t, state) -> CostAccumulator:
         zero = jnp.zeros_like(t)
-        empty = CostAccumulator(jnp.asarray(0, jnp.int32), zero, zero, zero, zero, zero, zero)
+        empty = CostAccumulator(jnp.asarray(0, jnp.int32), *([zero] * 8))
         return self.update(loop, empty, t, state)
 
     def update(self, loop, acc: CostAccumulator, t, state) -> CostAccumulator:
@@ -139,13 +147,15 @@ class CostReducer(AbstractReducer):
         f = y2 + o.rho * jnp.sum(u**2)
         margin = self.certificate(loop.observer.C, loop.regulator.filters.matrices(state.Y), state.B_hat, state.K)
         c = jnp.maximum(0.0, -margin)
+        b = jnp.maximum(0.0, jnp.max(jnp.abs(y)) - o.barrier_angle) ** 2
         half_dt = jnp.where(acc.count == 0, 0.0, 0.5 * (t - acc.t_prev))
         z = y2 / o.settle_tol**2
         in_window = acc.count >= self.window_from
         return CostAccumulator(
-            count=acc.count + 1, t_prev=t, f_prev=f, c_prev=c,
+            count=acc.count + 1, t_prev=t, f_prev=f, c_prev=c, b_prev=b,
             track=acc.track + half_dt * (f + acc.f_prev),
             certificate=acc.certificate + half_dt * (c + acc.c_prev),
+            barrier=acc.barrier + half_dt * (b + acc.b_prev),
             settle=acc.settle + jnp.where(in_window, z / (1 + z), 0.0),
         )  # fmt: skip
 
@@ -156,8 +166,9 @@ class CostReducer(AbstractReducer):
         missing = self.window_size - jnp.clip(acc.count - self.window_from, 0, self.window_size)
         settle = (acc.settle + missing) / self.window_size
         fall = jnp.where(status == OK, 0.0, (ts[-1] - t_final) / horizon)
-        cost = o.saturate(acc.track + o.settle_weight * settle) + o.fall_weight * fall
-        return {"cost": cost, "track": acc.track, "settle": settle, "fall": fall,
+        barrier = acc.barrier / horizon
+        cost = o.saturate(acc.track + o.settle_weight * settle) + o.fall_weight * fall + o.barrier_weight * barrier
+        return {"cost": cost, "track": acc.track, "settle": settle, "fall": fall, "barrier": barrier,
                 "certificate": acc.certificate / horizon, "status": status, "t_final": t_final,
                 "final_max_abs_y": jnp.max(jnp.abs(loop.plant.output(final.plant))), "num_steps": num_steps}
 
