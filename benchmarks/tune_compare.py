@@ -201,7 +201,7 @@ def failure_map(scenario: Path, folder: Path, tune_raw: dict, n: int, log: Path)
     }  # fmt: skip
     summary, sweep_out = _sweep(raw, scenario, folder, "tune_distribution", n, log)
     rows = read_table(sweep_out / "rollouts.csv")
-    ok = rows["settled"] & (rows["status"] == "ok")
+    ok = rows["settled"]  # settled implies status ok (jaxadapt.metrics)
     bins = {}
     for key in MAP_COLUMNS:
         x = rows[key]

@@ -9,6 +9,7 @@ option, e.g. `--out: /tmp/x is a directory, not a file`.
 import hashlib
 import io
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -61,6 +62,21 @@ def write_bytes(path, data: bytes) -> str:
     """Write `data` atomically to exactly `path`; returns its sha256 (hex)."""
     atomic_write(path, lambda tmp: Path(tmp).write_bytes(data))
     return hashlib.sha256(data).hexdigest()
+
+
+def rotate_write(latest: Path, previous: Path, blob: bytes) -> None:
+    """`latest` := blob, atomically, the file it replaces kept as `previous`: at every
+    moment at least one complete checkpoint exists (the tuning checkpoints)."""
+    if latest.exists():
+        os.replace(latest, previous)
+    write_bytes(latest, blob)
+
+
+def set_aside(path: Path, why: str) -> None:
+    """Say that a checkpoint is damaged and rename it NAME.damaged: never rotated into
+    the previous one, never read again."""
+    print(f"jaxadapt: {path}: damaged, {why}; set aside as {path.name}.damaged", file=sys.stderr, flush=True)
+    os.replace(path, path.with_name(f"{path.name}.damaged"))
 
 
 def write_npz(path, arrays: dict) -> str:

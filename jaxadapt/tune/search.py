@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
-from ..files import atomic_write
+from ..files import atomic_write, rotate_write, set_aside
 from .config import Problem
 from .objective import batch_loss, make_batch
 from .params import Tunable
@@ -62,8 +62,6 @@ from .train import (
     batch_summary,
     check_fresh,
     constants,
-    rotate_write,
-    set_aside,
 )
 
 

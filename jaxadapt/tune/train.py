@@ -16,7 +16,6 @@ import csv
 import functools
 import hashlib
 import io
-import os
 import sys
 import time
 from pathlib import Path
@@ -27,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ..files import atomic_write, npz_bytes, write_bytes
+from ..files import atomic_write, npz_bytes, rotate_write, set_aside
 from ..scenario import ScenarioError
 from .config import Problem
 from .objective import batch_loss, make_batch
@@ -117,21 +116,6 @@ def batch_summary(parts: dict) -> dict:
         "near_zero": float(np.mean((parts["status"] == 0) & (parts["final_max_abs_y"] < 0.01))),
         "certificate": float(np.mean(parts["certificate"])),
     }
-
-
-def rotate_write(latest: Path, previous: Path, blob: bytes) -> None:
-    """`latest` := blob, atomically, the file it replaces kept as `previous`: at every
-    moment at least one complete checkpoint exists (the gradient's and the searches')."""
-    if latest.exists():
-        os.replace(latest, previous)
-    write_bytes(latest, blob)
-
-
-def set_aside(path: Path, why: str) -> None:
-    """Say that a checkpoint is damaged and rename it NAME.damaged: never rotated into
-    the previous one, never read again."""
-    print(f"jaxadapt: {path}: damaged, {why}; set aside as {path.name}.damaged", file=sys.stderr, flush=True)
-    os.replace(path, path.with_name(f"{path.name}.damaged"))
 
 
 class CheckpointError(ScenarioError):
