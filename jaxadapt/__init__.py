@@ -5,7 +5,7 @@ from .closed_loop import ClosedLoop as ClosedLoop
 from .closed_loop import ClosedLoopState as ClosedLoopState
 from .closed_loop import Multisine as Multisine
 from .design import arm_reference_model as arm_reference_model
-from .design import arm_truth as arm_truth
+from .design import plant_truth as plant_truth
 from .design import certificate_margin as certificate_margin
 from .design import matching_gain as matching_gain
 from .design import nominal_initialisation as nominal_initialisation
@@ -17,8 +17,10 @@ from .filters import FilterBank as FilterBank
 from .filters import faddeev_leverrier as faddeev_leverrier
 from .metrics import summarise as summarise
 from .observer import AdaptiveObserver as AdaptiveObserver
+from .plants import AbstractArm as AbstractArm
 from .plants import AbstractPlant as AbstractPlant
 from .plants import LinearPlant as LinearPlant
+from .plants import ThreeLinkArm as ThreeLinkArm
 from .plants import TwoLinkArm as TwoLinkArm
 from .regulator import AdaptiveRegulator as AdaptiveRegulator
 from .scenario import Scenario as Scenario

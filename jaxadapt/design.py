@@ -14,7 +14,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._types import Array, Float, Scalar
-from .plants import TwoLinkArm
 
 
 def _blocks(C: Float[Array, "m n"]) -> list[int]:
@@ -94,21 +93,23 @@ def to_observer_form(A_p, B_p, C_p, A, C) -> tuple[Float[Array, "n m"], Float[Ar
 
 
 @jax.jit
-def arm_truth(arm: TwoLinkArm, A, C):
-    """The arm's true (G, B, T) in the observer's coordinates (linearised at q = 0)."""
-    return to_observer_form(*arm.linearisation(), A, C)
+def plant_truth(plant, A, C) -> tuple[Float[Array, "n m"], Float[Array, "n m"], Float[Array, "n n"]]:
+    """A plant's true (G, B, T) in the observer's coordinates (an arm: linearised at
+    the upright), as one compiled program."""
+    return plant.truth(A, C)
 
 
 @jax.jit
-def arm_reference_model(T: Float[Array, "4 4"], poles) -> Float[Array, "4 4"]:
+def arm_reference_model(T: Float[Array, "n n"], poles) -> Float[Array, "n n"]:
     """A_m that makes each joint obey q'' = -kp q - kd q' with the given poles
-    (joint 1: poles[0:2], joint 2: poles[2:4]), written in the observer's
-    coordinates x = T (q, q'). Matchable for every arm: rows of A + G C that B
-    cannot reach are kept automatically."""
+    (joint i: poles[2i : 2i + 2]), written in the observer's coordinates
+    x = T (q, q'). Matchable for every arm: rows of A + G C that B cannot reach
+    are kept automatically."""
     poles = jnp.asarray(poles)
-    kp = jnp.stack([poles[0] * poles[1], poles[2] * poles[3]]).real
-    kd = -jnp.stack([poles[0] + poles[1], poles[2] + poles[3]]).real
-    zero, eye = jnp.zeros((2, 2)), jnp.eye(2)
+    m = poles.shape[0] // 2
+    kp = jnp.stack([poles[2 * i] * poles[2 * i + 1] for i in range(m)]).real
+    kd = -jnp.stack([poles[2 * i] + poles[2 * i + 1] for i in range(m)]).real
+    zero, eye = jnp.zeros((m, m)), jnp.eye(m)
     A_cl = jnp.block([[zero, eye], [-jnp.diag(kp), -jnp.diag(kd)]])
     return T @ A_cl @ jnp.linalg.inv(T)
 
@@ -150,7 +151,7 @@ def safe_sqrt(x):
 
 
 def lambda_max_sym(S: Float[Array, "m m"]) -> Scalar:
-    """The largest eigenvalue of a symmetric matrix: closed form for m <= 2 (plain
+    """The largest eigenvalue of a symmetric matrix: closed form for m <= 3 (plain
     arithmetic, which the unrolled batch layout and reverse mode both need),
     `eigvalsh` beyond."""
     m = S.shape[0]
@@ -159,6 +160,18 @@ def lambda_max_sym(S: Float[Array, "m m"]) -> Scalar:
     if m == 2:
         a, b, c = S[0, 0], 0.5 * (S[0, 1] + S[1, 0]), S[1, 1]
         return 0.5 * (a + c) + safe_sqrt(0.25 * (a - c) ** 2 + b**2)
+    if m == 3:  # the trigonometric solution of the characteristic cubic
+        S = 0.5 * (S + S.T)
+        q = (S[0, 0] + S[1, 1] + S[2, 2]) / 3
+        off = S[0, 1] ** 2 + S[0, 2] ** 2 + S[1, 2] ** 2
+        p2 = ((S[0, 0] - q) ** 2 + (S[1, 1] - q) ** 2 + (S[2, 2] - q) ** 2 + 2 * off) / 6
+        p = safe_sqrt(p2)
+        scale = jnp.where(p > 0, p, 1.0)
+        a, b, c = (S[0, 0] - q) / scale, S[0, 1] / scale, S[0, 2] / scale
+        d, e, f = (S[1, 1] - q) / scale, S[1, 2] / scale, (S[2, 2] - q) / scale
+        r = 0.5 * (a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d))
+        r = jnp.clip(r, -1 + 1e-15, 1 - 1e-15)  # a finite derivative at repeated eigenvalues
+        return q + 2 * p * jnp.cos(jnp.arccos(r) / 3)
     return jnp.linalg.eigvalsh(S)[-1]
 
 
@@ -199,10 +212,10 @@ def certificate_margin(P, mu, C, sigma0, Yi: Float[Array, "n n n"], B_hat, K) ->
     return Certificate(P, mu, C, sigma0)(C, Yi, B_hat, K)
 
 
-def nominal_initialisation(arm: TwoLinkArm, A, C, A_m) -> tuple[Float[Array, "4 2"], Float[Array, "4 2"], Float[Array, "2 4"]]:
-    """(B_hat(0), G_hat(0), K(0)) from a model of the arm: its linearisation in the
+def nominal_initialisation(model, A, C, A_m) -> tuple[Float[Array, "n m"], Float[Array, "n m"], Float[Array, "m n"]]:
+    """(B_hat(0), G_hat(0), K(0)) from a model of the plant: its linearisation in the
     observer's coordinates and the matching gain K* of it (method.md, last section).
     The scheme needs this start: from K(0) = 0 the upright arm falls."""
-    G, B, _ = arm_truth(arm, A, C)
+    G, B, _ = plant_truth(model, A, C)
     K, _ = matching_gain(A, C, G, B, A_m)
     return B, G, K

@@ -6,8 +6,7 @@ import jax.numpy as jnp
 from ._types import Array, Float, Scalar
 from .design import safe_sqrt
 from .filters import FilterBank
-
-SWITCHES = ("hard", "continuous")
+from .switching import SWITCH_RULES, SWITCHES, AbstractSwitch
 
 
 class AdaptiveRegulator(eqx.Module):
@@ -17,9 +16,8 @@ class AdaptiveRegulator(eqx.Module):
     K[:, i]'  = -gamma B_hat^T Y_i^T C^T y - sigma K[:, i]          (31)
     sigma     = sigma0 ||y|| s(||k||)                                (32)
 
-    with s = 1[||k|| >= K0] (`switch="hard"`, as printed) or
-    s = clip(||k|| / K0 - 1, 0, 1) (`switch="continuous"`, differentiable in K0).
-    I_n (x) B_hat of (30) is never formed.
+    with the switching rule s of `jaxadapt.switching` ("hard" as printed, "continuous",
+    differentiable in K0, or "off"). I_n (x) B_hat of (30) is never formed.
     """
 
     A_m: Float[Array, "n n"]
@@ -28,14 +26,14 @@ class AdaptiveRegulator(eqx.Module):
     sigma0: Scalar
     K0: Scalar
     filters: FilterBank
-    switch: str = eqx.field(static=True)
+    switch: AbstractSwitch
 
-    def __init__(self, A_m, C, gamma=1.0, sigma0=0.1, K0=100.0, switch="continuous", realisation="full"):
+    def __init__(self, A_m, C, gamma=1.0, sigma0=0.1, K0=300.0, switch="continuous", realisation="full"):
         if switch not in SWITCHES:
             raise ValueError(f"switch must be one of {SWITCHES}, got {switch!r}")
         self.A_m, self.C = jnp.asarray(A_m), jnp.asarray(C)
         self.gamma, self.sigma0, self.K0 = map(jnp.asarray, (gamma, sigma0, K0))
-        self.switch = switch
+        self.switch = SWITCH_RULES[switch]()
         self.filters = FilterBank(self.A_m, realisation)
 
     def control(self, K: Float[Array, "m n"], x_hat: Float[Array, " n"]) -> Float[Array, " m"]:
@@ -45,11 +43,7 @@ class AdaptiveRegulator(eqx.Module):
         """The switched sigma of (32)."""
         # safe_sqrt: the same values, and a zero (not NaN) derivative at y = 0 or K = 0
         k_norm = safe_sqrt(jnp.sum(K**2))
-        if self.switch == "hard":
-            on = (k_norm >= self.K0).astype(K.dtype)
-        else:
-            on = jnp.clip(k_norm / self.K0 - 1, 0.0, 1.0)
-        return self.sigma0 * safe_sqrt(jnp.sum(y**2)) * on
+        return self.sigma0 * safe_sqrt(jnp.sum(y**2)) * self.switch(k_norm, self.K0)
 
     def derivatives(self, K, Y, x_hat, B_hat, y):
         """(K', Y') for the filter state Y of the bank."""

@@ -15,19 +15,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .design import arm_reference_model, arm_truth, matching_gain, place_observer_poles, spr_pair
+from .design import matching_gain, place_observer_poles, plant_truth, spr_pair
 from .filters import REALISATIONS
-from .plants import LinearPlant, TwoLinkArm
+from .plants import PLANTS, TwoLinkArm
+from .plants.base import REQUIRED
 from .regulator import SWITCHES
 from .setup import Design, Initial, perturb_estimates
 from .simulate import SOLVERS, Integrator, save_times
 
-PAPER_A = [[0.0, 1.0, 0.0, 0.0], [-1.0, -4.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0], [0.0, 0.0, -1.0, -4.0]]
-PAPER_C = [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]]
+#: the paper's observer poles for n = 4; n states get -3, -4, ..., -(n + 2)
 PAPER_OBSERVER_POLES = [-3.0, -4.0, -5.0, -6.0]
 #: default reference model: each joint q'' = -9 q - 6 q' (double pole at -3)
-DEFAULT_REFERENCE_POLES = [-3.0, -3.0, -3.0, -3.0]
-REQUIRED = object()
+DEFAULT_REFERENCE_POLE = -3.0
+PAPER_A, PAPER_C = TwoLinkArm.default_observer()
 #: integer fields are bounded where jax would overflow (PRNG seeds are 32-bit here)
 SEED_LIMIT = 2**32
 #: numbers larger in magnitude are refused as absurd (they overflow the design computations)
@@ -35,15 +35,20 @@ MAX_MAGNITUDE = 1e12
 MAX_STEPS_LIMIT = 2**31
 
 #: section -> key -> default (REQUIRED, None = derived, or a value)
+def _plant_keys() -> dict[str, Any]:
+    """Every plant kind's [plant] keys with their defaults (each kind takes its own)."""
+    keys: dict[str, Any] = {"kind": "two_link_arm"}
+    for cls in PLANTS.values():
+        keys.update({f.name: f.default for f in (*cls.parameters, *cls.initial) if f.name not in keys})
+    return keys
+
+
+#: section -> key -> default (REQUIRED, None = derived, or a value); [plant] is the
+#: union over plant kinds (the kind's own declaration decides which apply)
 SCHEMA: dict[str, dict[str, Any]] = {
-    "plant": {
-        "kind": "two_link_arm",
-        "L1": 1.0, "L2": 1.0, "M1": 1.0, "M2": 1.0, "g": 9.81,
-        "q0": [math.pi / 4, -math.pi / 4], "qdot0": [0.0, 0.0],
-        "G": REQUIRED, "B": REQUIRED, "x0": None,
-    },
+    "plant": _plant_keys(),
     "observer": {
-        "A": PAPER_A, "C": PAPER_C, "G0": None, "poles": None, "gamma": 1.0,
+        "A": None, "C": None, "G0": None, "poles": None, "gamma": 1.0,
         "B_hat_init": None, "G_hat_init": None, "x_hat_init": None,
     },
     "controller": {
@@ -55,9 +60,7 @@ SCHEMA: dict[str, dict[str, Any]] = {
         "dt": None, "max_steps": 200_000, "y_max": None, "state_max": 1e6, "realisation": "full",
     },
     "random_init": {"seed": 0, "spread_B_hat": 0.0, "spread_G_hat": 0.0, "spread_K": 0.0},
-}
-ARM_KEYS = {"L1", "L2", "M1", "M2", "g", "q0", "qdot0"}
-LINEAR_KEYS = {"G", "B", "x0"}
+}  # fmt: skip
 
 
 class ScenarioError(ValueError):
@@ -148,11 +151,8 @@ class Scenario:
 
     @property
     def truth(self):
-        """The plant's true (G, B) in observer coordinates (the arm: linearised at q = 0)."""
-        if isinstance(self.plant, TwoLinkArm):
-            G, B, _ = arm_truth(self.plant, self.design.A, self.design.C)
-            return G, B
-        return self.plant.G, self.plant.B
+        """The plant's true (G, B) in observer coordinates (an arm: linearised at the upright)."""
+        return plant_truth(self.plant, self.design.A, self.design.C)[:2]
 
 
 def read_toml(path, field: str | None = None) -> tuple[dict, str]:
@@ -199,12 +199,25 @@ def from_dict(raw: dict) -> Scenario:
     given = lambda s, k: k in raw.get(s, {})  # noqa: E731
     cfg = {s: {} for s in SCHEMA}
 
-    # ---- observer's structure first: it fixes n and m
-    A = _array(get("observer", "A"), _field("observer", "A"), None)
+    # ---- the plant's kind first: it may fix n and m and the observer's default structure
+    kind = _choice(get("plant", "kind"), _field("plant", "kind"), sorted(PLANTS))
+    cls = PLANTS[kind]
+    keys = {f.name: f for f in (*cls.parameters, *cls.initial)}
+    for key in raw.get("plant", {}):
+        if key != "kind" and key not in keys:
+            raise ScenarioError(f"{_field('plant', key)}: not a key of plant kind {kind!r} (its keys: {', '.join(keys)})")
+    cfg["plant"]["kind"] = kind
+    A_default, C_default = cls.default_observer()
+    for key, default in (("A", A_default), ("C", C_default)):
+        if not given("observer", key) and default is None:
+            raise ScenarioError(f"{_field('observer', key)}: required for plant kind {kind!r}")
+
+    # ---- observer's structure: it fixes n and m
+    A = _array(get("observer", "A") if given("observer", "A") else A_default, _field("observer", "A"), None)
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise ScenarioError(f"{_field('observer', 'A')}: must be square, got shape {A.shape}")
     n = A.shape[0]
-    C = _array(get("observer", "C"), _field("observer", "C"), None)
+    C = _array(get("observer", "C") if given("observer", "C") else C_default, _field("observer", "C"), None)
     if C.ndim != 2 or C.shape[1] != n:
         raise ScenarioError(f"{_field('observer', 'C')}: expected shape (m, {n}), got {C.shape}")
     m = C.shape[0]
@@ -215,35 +228,32 @@ def from_dict(raw: dict) -> Scenario:
     cfg["observer"].update(A=A, C=C)
 
     # ---- plant
-    kind = _choice(get("plant", "kind"), _field("plant", "kind"), ("two_link_arm", "linear"))
-    cfg["plant"]["kind"] = kind
-    other = LINEAR_KEYS if kind == "two_link_arm" else ARM_KEYS
-    for key in raw.get("plant", {}):
-        if key in other:
-            raise ScenarioError(f"{_field('plant', key)}: not a key of plant kind {kind!r}")
-    if kind == "two_link_arm":
-        if (n, m) != (4, 2):
-            raise ScenarioError(f"[observer] A, C: the two-link arm needs n = 4, m = 2, got n = {n}, m = {m}")
-        p = {k: number(get("plant", k), _field("plant", k), positive=True) for k in ("L1", "L2", "M1", "M2", "g")}
-        q0 = _array(get("plant", "q0"), _field("plant", "q0"), (2,))
-        qdot0 = _array(get("plant", "qdot0"), _field("plant", "qdot0"), (2,))
-        plant = TwoLinkArm(**p)
-        plant_state = np.concatenate([q0, qdot0])
-        nominal = arm_truth(TwoLinkArm(g=p["g"]), A, C)  # the designer's model: L = M = 1
-        if not all(np.all(np.isfinite(np.asarray(x))) for x in nominal):
-            raise ScenarioError(f"[plant] g: the nominal arm's linearisation is not finite at g = {p['g']!r}")
-        cfg["plant"].update(p, q0=q0, qdot0=qdot0)
-    else:
-        for k in ("G", "B"):
-            if not given("plant", k):
-                raise ScenarioError(f"{_field('plant', k)}: required for plant kind 'linear'")
-        G = _array(get("plant", "G"), _field("plant", "G"), (n, m))
-        B = _array(get("plant", "B"), _field("plant", "B"), (n, m))
-        x0 = _array(get("plant", "x0") if given("plant", "x0") else np.zeros(n), _field("plant", "x0"), (n,))
-        plant = LinearPlant(A, C, G, B)
-        plant_state = x0
-        nominal = None
-        cfg["plant"].update(G=G, B=B, x0=x0)
+    if cls.size is not None and (n, m) != cls.size:
+        raise ScenarioError(f"[observer] A, C: plant kind {kind!r} needs n = {cls.size[0]}, m = {cls.size[1]}, "
+                            f"got n = {n}, m = {m}")
+    values = {}
+    for f in keys.values():
+        where = _field("plant", f.name)
+        value = raw.get("plant", {}).get(f.name, f.default)
+        if value is REQUIRED:
+            raise ScenarioError(f"{where}: required for plant kind {kind!r}")
+        shape = f.resolved(n, m)
+        if value is None:
+            value = np.zeros(shape)
+        values[f.name] = _array(value, where, shape) if shape else number(value, where, positive=f.positive)
+        if shape and f.positive and np.any(values[f.name] <= 0):
+            raise ScenarioError(f"{where}: must be positive, got {values[f.name].tolist()}")
+    try:
+        plant = cls.build({f.name: values[f.name] for f in cls.parameters}, A, C)
+    except ValueError as e:
+        raise ScenarioError(f"[plant] {e}") from None
+    plant_state = np.asarray(cls.initial_state(values), dtype=float)
+    model = cls.nominal(values)  # the designer's model (the arm: L = M = 1), or None
+    nominal = None if model is None else plant_truth(model, A, C)
+    if nominal is not None and not all(np.all(np.isfinite(np.asarray(x))) for x in nominal):
+        known = ", ".join(f.name for f in cls.parameters if not f.uncertain)
+        raise ScenarioError(f"[plant] {known}: the nominal model's linearisation is not finite for these values")
+    cfg["plant"].update(values)
 
     # ---- observer gain and initial estimates
     if given("observer", "G0") and given("observer", "poles"):
@@ -252,7 +262,7 @@ def from_dict(raw: dict) -> Scenario:
         G0 = _array(get("observer", "G0"), _field("observer", "G0"), (n, m))
         where_G0 = _field("observer", "G0")
     else:
-        poles = get("observer", "poles") if given("observer", "poles") else PAPER_OBSERVER_POLES[:n]
+        poles = get("observer", "poles") if given("observer", "poles") else [-3.0 - i for i in range(n)]
         poles = _array(poles, _field("observer", "poles"), (n,))
         if np.any(poles >= 0):
             raise ScenarioError(f"{_field('observer', 'poles')}: must be negative, got {poles.tolist()}")
@@ -275,9 +285,11 @@ def from_dict(raw: dict) -> Scenario:
     x_hat_init = get("observer", "x_hat_init")
     if isinstance(x_hat_init, str):
         _choice(x_hat_init, _field("observer", "x_hat_init"), ("at_rest",))
-        if nominal is None:
-            raise ScenarioError("[observer] x_hat_init: 'at_rest' is for the two-link arm")
-        x_hat = np.asarray(nominal[2]) @ np.concatenate([plant_state[:2], np.zeros(2)])
+        rest = None if nominal is None else plant.at_rest(jnp.asarray(plant_state))
+        if rest is None:
+            raise ScenarioError(f"[observer] x_hat_init: 'at_rest' needs a plant with a nominal model and velocities, "
+                                f"not kind {kind!r}")
+        x_hat = np.asarray(nominal[2]) @ np.asarray(rest)
     elif x_hat_init is None:
         x_hat = np.zeros(n)
     else:
@@ -287,11 +299,11 @@ def from_dict(raw: dict) -> Scenario:
     # ---- controller
     if given("controller", "A_m"):
         A_m = _array(get("controller", "A_m"), _field("controller", "A_m"), (n, n))
-    elif nominal is not None:
-        A_m = np.array(arm_reference_model(nominal[2], DEFAULT_REFERENCE_POLES))
+    elif nominal is not None and (A_m := cls.reference_model(nominal[2], [DEFAULT_REFERENCE_POLE] * n)) is not None:
+        A_m = np.array(A_m)
         A_m[np.abs(A_m) < 1e-12] = 0.0
     else:
-        raise ScenarioError("[controller] A_m: required for plant kind 'linear'")
+        raise ScenarioError(f"[controller] A_m: required for plant kind {kind!r}")
     _hurwitz(A_m, _field("controller", "A_m"))
     cc = cfg["controller"]
     cc["A_m"] = A_m
@@ -335,7 +347,7 @@ def from_dict(raw: dict) -> Scenario:
     if sc["solver"] == "rk4" and sc["dt"] is None:
         raise ScenarioError("[simulation] dt: solver 'rk4' is fixed-step and needs dt")
     sc["max_steps"] = sim("max_steps", positive=True, integer=True, below=MAX_STEPS_LIMIT)
-    sc["y_max"] = sim("y_max", positive=True) if given("simulation", "y_max") else (math.pi if nominal is not None else 1e3)
+    sc["y_max"] = sim("y_max", positive=True) if given("simulation", "y_max") else cls.y_max
     sc["state_max"] = sim("state_max", positive=True)
     sc["realisation"] = _choice(get("simulation", "realisation"), _field("simulation", "realisation"), REALISATIONS)
     check_save_grid(sc["t1"], sc["save_dt"], n, m, plant_state.shape[0], sc["realisation"], "[simulation] t1, save_dt")
@@ -360,8 +372,15 @@ def from_dict(raw: dict) -> Scenario:
         solver=sc["solver"], rtol=sc["rtol"], atol=sc["atol"], dt=sc["dt"], max_steps=sc["max_steps"],
         y_max=sc["y_max"], state_max=sc["state_max"],
     )
-    warnings = k0_warnings(A, C, plant, A_m, cc["K0"], nominal)
+    warnings = k0_warnings(A, C, plant, A_m, cc["K0"], nominal if _same(plant, model) else None)
     return Scenario(cfg, plant, design, initial, integrator, save_times(sc["t1"], sc["save_dt"]), nominal, warnings)
+
+
+def _same(plant, model) -> bool:
+    """Whether `model` is `plant` (then its truth is already computed)."""
+    return model is not None and all(
+        np.array_equal(np.asarray(getattr(plant, f.name)), np.asarray(getattr(model, f.name))) for f in plant.parameters
+    )
 
 
 def check_save_grid(t1, save_dt, n, m, p, realisation, where) -> int:
@@ -377,22 +396,20 @@ def check_save_grid(t1, save_dt, n, m, p, realisation, where) -> int:
     return count
 
 
-def k0_warnings(A, C, plant, A_m, K0, nominal=None) -> tuple[str, ...]:
-    """Theorem 3 assumes K0 > ||k*||, k* = vec(K*) of the plant's matching gain (the
-    arm: linearised at the upright). Smaller K0 is allowed (docs/design.md) but warned of."""
-    if not isinstance(plant, TwoLinkArm):
-        G, B = plant.G, plant.B
-    elif nominal is not None and all(float(getattr(plant, k)) == 1.0 for k in ("L1", "L2", "M1", "M2")):
-        G, B = nominal[0], nominal[1]  # the nominal arm: already linearised
-    else:
+def k0_warnings(A, C, plant, A_m, K0, truth=None) -> tuple[str, ...]:
+    """Theorem 3 assumes K0 > ||k*||, k* = vec(K*) of the plant's matching gain (an
+    arm: linearised at the upright; `truth`: its (G, B) if already known). Smaller
+    K0 is allowed (docs/design.md) but warned of."""
+    if truth is None:
         try:
-            G, B = arm_truth(plant, A, C)[:2]
+            truth = plant_truth(plant, A, C)
         except ValueError:  # LinAlgError: a singular mass matrix
-            G = B = np.full((1, 1), np.nan)
-    G, B = np.asarray(G), np.asarray(B)
+            truth = (np.full((1, 1), np.nan),) * 2
+    G, B = np.asarray(truth[0]), np.asarray(truth[1])
     if not (np.all(np.isfinite(G)) and np.all(np.isfinite(B))):
-        raise ScenarioError("[plant] L1, L2, M1, M2: the arm's linearisation at the upright is not finite "
-                            "(its mass matrix is singular there)")
+        names = ", ".join(f.name for f in plant.parameters if f.uncertain)
+        raise ScenarioError(f"[plant] {names}: the plant's linearisation is not finite "
+                            "(an arm's mass matrix is singular at the upright)")
     target = np.asarray(A_m) - np.asarray(A) - G @ np.asarray(C)
     K = np.linalg.pinv(B) @ target  # design.matching_gain, in numpy
     if np.linalg.norm(B @ K - target) > 1e-8 * max(1.0, float(np.linalg.norm(A_m))):

@@ -6,6 +6,7 @@ import numpy as np
 from reference import DenseLoop
 
 from jaxadapt import ClosedLoop, ClosedLoopState, Design, LinearPlant, TwoLinkArm, make_loop, place_observer_poles
+from jaxadapt.plants import AbstractArm, ThreeLinkArm
 from jaxadapt.reproduce import scenario_path
 from jaxadapt.scenario import load
 
@@ -39,9 +40,10 @@ def random_linear_design(n, m, seed, switch="continuous", realisation="full", si
 
 
 def dense_of(loop: ClosedLoop, design: Design) -> DenseLoop:
-    if isinstance(loop.plant, TwoLinkArm):
+    if isinstance(loop.plant, AbstractArm):
         p = loop.plant
-        plant = ("arm", tuple(float(getattr(p, k)) for k in ("L1", "L2", "M1", "M2", "g")))
+        name = {TwoLinkArm: "arm", ThreeLinkArm: "arm3"}[type(p)]
+        plant = (name, tuple(float(getattr(p, f.name)) for f in p.parameters))
     else:
         plant = ("linear", (np.asarray(loop.plant.G), np.asarray(loop.plant.B)))
     d = design
@@ -53,7 +55,7 @@ def dense_of(loop: ClosedLoop, design: Design) -> DenseLoop:
 def random_state(loop: ClosedLoop, key, scale=0.5) -> ClosedLoopState:
     """A random full-realisation state of the right shapes."""
     n, m = loop.observer.A.shape[0], loop.observer.C.shape[0]
-    p = 4 if isinstance(loop.plant, TwoLinkArm) else n
+    p = 2 * m if isinstance(loop.plant, AbstractArm) else n
     shapes = ClosedLoopState(plant=(p,), x_hat=(n,), B_hat=(n, m), G_hat=(n, m), X=(2 * m, n, n), K=(m, n), Y=(n, n, n))
     keys = jax.random.split(key, 7)
     return ClosedLoopState(*[scale * jax.random.normal(k, s) for k, s in zip(keys, shapes)])

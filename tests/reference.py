@@ -31,15 +31,35 @@ def arm_rhs(p, x, tau):
     return np.concatenate([[dq1, dq2], ddq])
 
 
+def three_link_rhs(p, x, tau):
+    """The three-link arm in absolute link angles phi = S q (a formulation other than
+    the package's): sum_b M_ab [cos(phi_a - phi_b) phi_b'' + sin(phi_a - phi_b) phi_b'^2]
+    - g w_a L_a sin(phi_a) = (S^-T tau)_a, with M_ab = L_a L_b w_max(a, b)."""
+    L, Ms, g = np.array(p[:3]), np.array(p[3:6]), p[6]
+    w = np.cumsum(Ms[::-1])[::-1]  # w_a = M_a + ... + M_3
+    S = np.tril(np.ones((3, 3)))
+    phi, dphi = S @ x[:3], S @ x[3:]
+    M = np.array([[L[a] * L[b] * w[max(a, b)] for b in range(3)] for a in range(3)])
+    diff = phi[:, None] - phi[None, :]
+    lhs = M * np.cos(diff)
+    rhs = np.linalg.solve(S.T, tau) - (M * np.sin(diff)) @ dphi**2 + g * w * L * np.sin(phi)
+    ddphi = np.linalg.solve(lhs, rhs)
+    return np.concatenate([x[3:], np.linalg.solve(S, ddphi)])
+
+
+ARM_RHS = {"arm": (2, arm_rhs), "arm3": (3, three_link_rhs)}
+
+
 class DenseLoop:
-    """plant: ("arm", (L1, L2, M1, M2, g)) or ("linear", (G, B)) in the observer's form."""
+    """plant: ("arm", (L1, L2, M1, M2, g)), ("arm3", (L1, L2, L3, M1, M2, M3, g)) or
+    ("linear", (G, B)) in the observer's form."""
 
     def __init__(self, plant, A, C, G0, gamma_theta, A_m, gamma_k, sigma0, K0, switch):
         self.plant = plant
         self.A, self.C, self.G0, self.A_m = map(np.asarray, (A, C, G0, A_m))
         self.gt, self.gk, self.s0, self.K0, self.switch = gamma_theta, gamma_k, sigma0, K0, switch
         self.n, self.m = self.A.shape[0], self.C.shape[0]
-        self.p = 4 if plant[0] == "arm" else self.n
+        self.p = 2 * ARM_RHS[plant[0]][0] if plant[0] in ARM_RHS else self.n
 
     # layout of the flat state: plant, x_hat, theta (2mn), X (n x 2mn, vec), k (mn), Y (n x n^2, vec)
     def sizes(self):
@@ -61,8 +81,8 @@ class DenseLoop:
         Th = unvec(theta, n, 2 * m)
         B_hat, G_hat = Th[:, :m], Th[:, m:]
         K = unvec(k, m, n)
-        if self.plant[0] == "arm":
-            y = xp[:2]
+        if self.plant[0] in ARM_RHS:
+            y = xp[: self.m]
         else:
             y = self.C @ xp
         u = K @ x_hat
@@ -78,12 +98,14 @@ class DenseLoop:
         k_norm = np.linalg.norm(k)
         if self.switch == "hard":
             on = 1.0 if k_norm >= self.K0 else 0.0
+        elif self.switch == "off":
+            on = 0.0
         else:
             on = min(max(k_norm / self.K0 - 1, 0.0), 1.0)
         sigma = self.s0 * np.linalg.norm(y) * on  # (32)
         k_dot = -self.gk * B_d.T @ Y.T @ self.C.T @ y - sigma * k  # (31) on y
-        if self.plant[0] == "arm":
-            xp_dot = arm_rhs(self.plant[1], xp, u)
+        if self.plant[0] in ARM_RHS:
+            xp_dot = ARM_RHS[self.plant[0]][1](self.plant[1], xp, u)
         else:
             G, B = self.plant[1]
             xp_dot = (self.A + G @ self.C) @ xp + B @ u

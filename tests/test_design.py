@@ -9,7 +9,7 @@ from helpers import paper_scenario, random_linear_design
 
 from jaxadapt import (
     TwoLinkArm,
-    arm_truth,
+    plant_truth,
     matching_gain,
     place_observer_poles,
     solve_lyapunov,
@@ -40,7 +40,7 @@ def test_observer_poles_differentiable():
 
 @pytest.mark.parametrize("arm", [TwoLinkArm(), TwoLinkArm(0.7, 1.3, 1.3, 0.7)])
 def test_matching_exact_for_reference_model(arm):
-    G, B, T = arm_truth(arm, A, C)
+    G, B, T = plant_truth(arm, A, C)
     A_m = arm_reference_model(T, [-3.0, -3.0, -2.0, -4.0])
     K, residual = matching_gain(A, C, G, B, A_m)
     assert residual < 1e-9
@@ -49,7 +49,7 @@ def test_matching_exact_for_reference_model(arm):
 
 
 def test_matching_residual_reports_unreachable_rows():
-    G, B, T = arm_truth(TwoLinkArm(), A, C)
+    G, B, T = plant_truth(TwoLinkArm(), A, C)
     A_m = -np.eye(4)  # changes rows B cannot reach
     _, residual = matching_gain(A, C, G, B, A_m)
     assert residual > 1.0
@@ -97,7 +97,7 @@ def test_nominal_initialisation_matches_arm():
     from jaxadapt import nominal_initialisation
 
     arm = TwoLinkArm(0.8, 1.1, 1.2, 0.9)
-    G, B, T = arm_truth(arm, A, C)
+    G, B, T = plant_truth(arm, A, C)
     A_m = arm_reference_model(T, [-3.0, -3.0, -3.0, -3.0])
     B0, G0, K0 = nominal_initialisation(arm, A, C, A_m)
     np.testing.assert_allclose(A + G0 @ C + B0 @ K0, A_m, atol=1e-9)

@@ -54,7 +54,7 @@ def test_k0_not_above_kstar_warns():
 def test_k0_warning_on_stderr_and_in_summaries(tmp_path, monkeypatch, capsys):
     from jaxadapt.sweep import from_spec_dict
     from jaxadapt.sweep.report import summarise
-    from jaxadapt.sweep.store import COLUMNS
+    from jaxadapt.sweep.store import columns
 
     (tmp_path / "k0.toml").write_text("[controller]\nK0 = 100.0\n[simulation]\nt1 = 0.5\nsave_dt = 0.05\n")
     monkeypatch.chdir(tmp_path)
@@ -62,7 +62,7 @@ def test_k0_warning_on_stderr_and_in_summaries(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert err.startswith("jaxadapt: warning: [controller] K0: 100 is not above ||k*||")
     spec = from_spec_dict({"sweep": {"n": 2}, "cases": {"low": {"scenario": {"controller": {"K0": 100.0}}}, "ok": {}}})
-    rows = {k: np.zeros(4) for k in COLUMNS}
+    rows = {k: np.zeros(4) for k in columns(spec)}
     rows.update(case=np.array(["low", "low", "ok", "ok"]), controller=np.array(["adaptive"] * 4),
                 status=np.array(["ok"] * 4), settled=np.ones(4, bool), index=np.array([0, 1, 0, 1]))
     warnings = summarise(spec, rows)["warnings"]

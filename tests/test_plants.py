@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from reference import arm_rhs
 
-from jaxadapt import TwoLinkArm, arm_truth
+from jaxadapt import TwoLinkArm, plant_truth
 from jaxadapt.scenario import PAPER_A, PAPER_C
 
 ARMS = [TwoLinkArm(), TwoLinkArm(0.7, 1.3, 1.3, 0.7), TwoLinkArm(1.2, 0.8, 0.9, 1.4, 9.7)]
@@ -41,7 +41,7 @@ def test_vector_field_matches_reference_transcription(arm):
 def test_observer_form_reproduces_physical_transfer_matrix(arm):
     """C (sI - A - G C)^-1 B equals the transfer matrix of the Jacobian linearisation at q = 0."""
     A, C = jnp.asarray(PAPER_A), jnp.asarray(PAPER_C)
-    G, B, _ = arm_truth(arm, A, C)
+    G, B, _ = plant_truth(arm, A, C)
     x0, u0 = jnp.zeros(4), jnp.zeros(2)
     Jx = jax.jacfwd(arm.vector_field, 0)(x0, u0)
     Ju = jax.jacfwd(arm.vector_field, 1)(x0, u0)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxadapt import TwoLinkArm, arm_truth
+from jaxadapt import TwoLinkArm, plant_truth
 from jaxadapt.cli import main as cli_main
 from jaxadapt.run import run
 from jaxadapt.scenario import ScenarioError, from_dict
@@ -88,7 +88,7 @@ def test_reference_table_shape(reference, tmp_path):
     sc = from_dict(tomllib.loads(FIG5.read_text()))
     for j in np.nonzero(rows["controller"] == "frozen")[0]:
         arm = TwoLinkArm(*(rows[k][j] for k in ("L1", "L2", "M1", "M2")))
-        _, B, _ = arm_truth(arm, sc.design.A, sc.design.C)
+        _, B, _ = plant_truth(arm, sc.design.A, sc.design.C)
         assert rows["final_B_error"][j] == pytest.approx(float(np.linalg.norm(sc.initial.B_hat - B)), rel=1e-12)
 
 

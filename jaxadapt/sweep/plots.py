@@ -20,14 +20,19 @@ import numpy as np  # noqa: E402
 from ..files import atomic_write  # noqa: E402
 from .report import wilson  # noqa: E402
 from .spec import SweepSpec  # noqa: E402
+from .store import plant_columns  # noqa: E402
 
-LABELS = {
-    "q1_0": "$q_1(0)$ (rad)", "q2_0": "$q_2(0)$ (rad)", "L1": "$L_1$ (m)", "L2": "$L_2$ (m)",
-    "M1": "$M_1$ (kg)", "M2": "$M_2$ (kg)",
+
+def labels(spec: SweepSpec) -> dict[str, str]:
+    """Sampled column -> axis label."""
+    return {**plant_columns(spec), **DEVIATION_LABELS}
+
+#: labels of the estimates' deviations; the plant's own columns bring theirs (store.plant_columns)
+DEVIATION_LABELS = {
     "dB_hat0": r"$\|\hat B(0) - \hat B_{nom}\| / \|\hat B_{nom}\|$",
     "dG_hat0": r"$\|\hat G(0) - \hat G_{nom}\| / \|\hat G_{nom}\|$",
     "dK0": r"$\|K(0) - K^*_{nom}\| / \|K^*_{nom}\|$",
-}  # fmt: skip
+}
 STYLE = {"adaptive": {"color": "C0", "marker": "o"}, "frozen": {"color": "C3", "marker": "s"}}
 
 
@@ -44,7 +49,7 @@ def _units(spec, rows):
 
 
 def basin(spec: SweepSpec, rows: dict, path) -> bool:
-    cases = [c for c in spec.cases if c.sample["q0"] == "grid"]
+    cases = [c for c in spec.cases if c.sample["q0"] == "grid" and len(c.sample["q0_num"]) == 2]
     if not cases:
         return False
     nc, nk = len(cases), len(spec.controllers)
@@ -65,14 +70,14 @@ def basin(spec: SweepSpec, rows: dict, path) -> bool:
                 t.T, origin="lower", extent=(lo1 - d1 / 2, hi1 + d1 / 2, lo2 - d2 / 2, hi2 + d2 / 2),
                 vmin=0, vmax=vmax, cmap=cmap, aspect="auto",
             )  # fmt: skip
-            q1, q2 = rows["q1_0"][m], rows["q2_0"][m]
+            (c1, l1), (c2, l2) = list(plant_columns(spec).items())[:2]
+            q1, q2 = rows[c1][m], rows[c2][m]
             div = rows["status"][m] == "diverged"
             other = ~rows["settled"][m] & ~div
             ax.plot(q1[div], q2[div], "x", color="red", ms=3.5, mew=0.9, label="diverged")
             ax.plot(q1[other], q2[other], "+", color="black", ms=4, mew=0.9, label="not settled (status ok)")
             k, n = int(rows["settled"][m].sum()), int(m.sum())
-            ax.set(xlabel="$q_1(0)$ (rad)", ylabel="$q_2(0)$ (rad)",
-                   title=f"{case.title}, {controller}: {k}/{n} settled")  # fmt: skip
+            ax.set(xlabel=l1, ylabel=l2, title=f"{case.title}, {controller}: {k}/{n} settled")
             ax.title.set_fontsize(9)
             if div.any() or other.any():
                 ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
@@ -138,11 +143,13 @@ def _varies(x) -> bool:
 def varied(spec: SweepSpec, rows: dict) -> dict[str, list]:
     """Sampled value -> the cases in which it varies (grid q(0) is left to the basin plot)."""
     out = {}
-    for key in LABELS:
+    start = [k for k in plant_columns(spec) if k.endswith("_0")]
+    for key in labels(spec):
         cases = [
-            c for c in spec.cases
-            if _varies(rows[key][rows["case"] == c.name]) and not (key in ("q1_0", "q2_0") and c.sample["q0"] == "grid")
-        ]  # fmt: skip
+            c
+            for c in spec.cases
+            if _varies(rows[key][rows["case"] == c.name]) and not (key in start and c.sample["q0"] == "grid")
+        ]
         if cases:
             out[key] = cases
     return out
@@ -167,7 +174,7 @@ def success_vs_parameters(spec: SweepSpec, rows: dict, path) -> bool:
         if np.min(x) > 0 and np.max(x) / np.min(x) > 30:
             ax.set_xscale("log")
             ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-        ax.set(xlabel=LABELS[key], ylabel="success rate", ylim=(-0.03, 1.03))
+        ax.set(xlabel=labels(spec)[key], ylabel="success rate", ylim=(-0.03, 1.03))
         if len(cases) < len(spec.cases) or len(spec.cases) > 1:
             ax.set_title(", ".join(c.name for c in cases), fontsize=7)
         ax.grid(alpha=0.3)

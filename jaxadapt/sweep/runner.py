@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ..design import arm_truth
+from ..design import plant_truth
 from ..engine import finish_batch, plant_axes, simulate_batch
 from ..metrics import summarise_trace, summary_reducer, trace_fn
 from ..scenario import Scenario
@@ -39,13 +39,11 @@ from ..simulate import Integrator, save_times, simulate
 from ..unroll import _Constants
 from .samplers import draw_batch
 from .spec import Case, SweepSpec, controller_design
+from .store import DEVIATIONS
 
 AXIS = "samples"
 #: engine rollouts queued per device and call, in lanes (unused places are padding, never integrated)
 QUEUE_LANES = 16
-#: the per-sample values recorded besides the sampler's own (relative Frobenius
-#: deviations of the initial estimates from the case's base estimates)
-DEVIATIONS = ("dB_hat0", "dG_hat0", "dK0")
 #: what a trajectory file keeps of the trace
 TRAJECTORY_KEYS = ("y", "u", "e1", "K_norm", "margin")
 
@@ -74,7 +72,7 @@ def _draw(sampler, plant, initial, nominal, A, C, indices, *, seed: int, at_rest
         plant=plant, design=None, initial=initial, integrator=None, ts=None, nominal=nominal,
     )  # fmt: skip
     s = draw_batch(sampler, base, seed, indices)
-    truth = jax.vmap(lambda p: arm_truth(p, A, C)[:2])(s.plant)
+    truth = jax.vmap(lambda p: plant_truth(p, A, C)[:2])(s.plant)
     dev = jax.vmap(
         lambda i: (_relative(i.B_hat, initial.B_hat), _relative(i.G_hat, initial.G_hat), _relative(i.K, initial.K))
     )(s.initial)

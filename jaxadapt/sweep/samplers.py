@@ -1,4 +1,5 @@
-"""Per-sample variation for sweeps and training batches.
+"""Per-sample variation for sweeps and training batches, for any plant (what varies
+is what the plant declares: its sampled start and its uncertain parameters).
 
 Sample i of a sweep depends on the seed and on i alone
 (`jax.random.fold_in(PRNGKey(seed), i)`), so results do not depend on chunk
@@ -10,64 +11,63 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._types import Array, Float
-from ..plants import TwoLinkArm
+from ..plants import AbstractPlant
 from ..scenario import Scenario
 from ..setup import Initial, perturb_estimates
-
-ARM_PARAMETERS = ("L1", "L2", "M1", "M2")
 
 
 class Sampler(eqx.Module):
     """What varies from sample to sample around a base scenario.
 
-    - `q0_grid` (G, 2): sample i takes grid point i (basin maps); or
-    - `q0_low`, `q0_high` (2,): q(0) uniform in the box; or neither: the base q(0);
-    - `perturb`: each of `perturb_keys` scaled by an independent U(1 - p, 1 + p)
-      (MATLAB's `ureal(..., 'Percentage', 100 p)`);
+    - `q0_grid` (G, d): sample i starts at grid point i (basin maps); or
+    - `q0_low`, `q0_high` (d,): the start uniform in the box; or neither: the base's.
+      The start is the plant's `start` (an arm's q(0), a linear plant's x(0));
+    - `perturb`: every entry of the uncertain parameters `perturb_keys` scaled by an
+      independent U(1 - p, 1 + p) (MATLAB's `ureal(..., 'Percentage', 100 p)`);
     - `spread_*`: random initial estimates x -> x (1 + r N(0, 1)) around the base's.
     """
 
-    q0_grid: Float[Array, "G 2"] | None = None
-    q0_low: Float[Array, " 2"] | None = None
-    q0_high: Float[Array, " 2"] | None = None
+    q0_grid: Float[Array, "G d"] | None = None
+    q0_low: Float[Array, " d"] | None = None
+    q0_high: Float[Array, " d"] | None = None
     perturb: float = eqx.field(static=True, default=0.0)
-    perturb_keys: tuple[str, ...] = eqx.field(static=True, default=ARM_PARAMETERS)
+    perturb_keys: tuple[str, ...] | None = eqx.field(static=True, default=None)  # None: every uncertain one
     spread_B_hat: float = eqx.field(static=True, default=0.0)
     spread_G_hat: float = eqx.field(static=True, default=0.0)
     spread_K: float = eqx.field(static=True, default=0.0)
 
 
 class Sample(NamedTuple):
-    plant: TwoLinkArm
+    plant: AbstractPlant
     initial: Initial
-    values: dict  # the sampled numbers, for the results table
+    values: dict  # the sampled numbers, for the results table (the plant's `columns`)
 
 
 def draw(sampler: Sampler, base: Scenario, seed: int, index) -> Sample:
     """Sample `index` of the sweep `(sampler, base, seed)`."""
-    if not isinstance(base.plant, TwoLinkArm):
-        raise ValueError("sweep samplers vary the two-link arm; the base scenario must be one")
+    plant, init = base.plant, base.initial
     key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
     k_q0, k_par, k_est = jax.random.split(key, 3)
-    init = base.initial
-    q0 = init.plant[:2]
+    start = plant.start_of(init.plant)
     if sampler.q0_grid is not None:
-        q0 = sampler.q0_grid[index]
+        start = sampler.q0_grid[index]
     elif sampler.q0_low is not None:
-        q0 = jax.random.uniform(k_q0, (2,), init.plant.dtype, sampler.q0_low, sampler.q0_high)
-    plant_state = init.plant.at[:2].set(q0)
+        start = jax.random.uniform(k_q0, start.shape, init.plant.dtype, sampler.q0_low, sampler.q0_high)
+    plant_state = plant.with_start(init.plant, start)
     x_hat = init.x_hat
     if isinstance(base.config["observer"]["x_hat_init"], str):  # "at_rest"
-        x_hat = base.nominal[2] @ jnp.concatenate([q0, jnp.zeros(2, q0.dtype)])
-    params = {k: getattr(base.plant, k) for k in (*ARM_PARAMETERS, "g")}
+        x_hat = base.nominal[2] @ plant.at_rest(plant_state)
     if sampler.perturb > 0:
-        factors = jax.random.uniform(
-            k_par, (len(sampler.perturb_keys),), init.plant.dtype, 1 - sampler.perturb, 1 + sampler.perturb
-        )
-        for name, f in zip(sampler.perturb_keys, factors):
-            params[name] = params[name] * f
+        names = tuple(plant.uncertain()) if sampler.perturb_keys is None else sampler.perturb_keys
+        values = [jnp.asarray(getattr(plant, k)) for k in names]
+        sizes = [v.size for v in values]
+        factors = jax.random.uniform(k_par, (sum(sizes),), init.plant.dtype, 1 - sampler.perturb, 1 + sampler.perturb)
+        parts = jnp.split(factors, np.cumsum(sizes)[:-1]) if len(sizes) > 1 else [factors]
+        scaled = tuple(v * f.reshape(v.shape) for v, f in zip(values, parts))
+        plant = eqx.tree_at(lambda p: tuple(getattr(p, k) for k in names), plant, scaled)
     initial = perturb_estimates(
         k_est,
         init._replace(plant=plant_state, x_hat=x_hat),
@@ -75,8 +75,7 @@ def draw(sampler: Sampler, base: Scenario, seed: int, index) -> Sample:
         sampler.spread_G_hat,
         sampler.spread_K,
     )
-    values = {"q1_0": q0[0], "q2_0": q0[1], **{k: params[k] for k in ARM_PARAMETERS}}
-    return Sample(TwoLinkArm(**params), initial, values)
+    return Sample(plant, initial, plant.column_values(start))
 
 
 def draw_batch(sampler: Sampler, base: Scenario, seed: int, indices) -> Sample:

@@ -14,7 +14,8 @@ to sample around it, how many samples, one seed and a chunk size:
     q0 = "uniform"                  # "base" | "uniform" | "grid" | "points"
     q0_low = ["-pi/3", "-pi/3"]
     q0_high = ["pi/3", "pi/3"]
-    percent = 30                    # L1, L2, M1, M2 each x U(1 - p/100, 1 + p/100)
+    percent = 30                    # the plant's uncertain parameters (the arm: L1, L2, M1, M2)
+                                    # each x U(1 - p/100, 1 + p/100)
 
     [scenario.simulation]           # inline overrides of the base scenario
     t1 = 20.0
@@ -44,7 +45,7 @@ from .. import limits
 from ..scenario import MAX_STEPS_LIMIT, SEED_LIMIT, Scenario, ScenarioError, _choice, from_dict, read_toml, to_toml
 from ..scenario import SCHEMA as SCENARIO_SCHEMA
 from ..scenario import number as _number
-from .samplers import ARM_PARAMETERS, Sampler
+from .samplers import Sampler
 
 #: "adaptive": the scenario as given; "frozen": gamma_theta = gamma_k = sigma0 = 0,
 #: i.e. the fixed observer-based linear controller u = K(0) x_hat built from the
@@ -55,6 +56,8 @@ Q0_KINDS = ("base", "uniform", "grid", "points")
 #: "diffrax": jax.vmap(simulate) with a saved trace, the reference path
 ENGINES = ("unrolled", "diffrax")
 DEFAULT_LANES = {"unrolled": 128, "diffrax": 16}
+#: the most grid points a q0 = "grid" sampling may define
+MAX_GRID = 10**7
 
 SWEEP_SCHEMA: dict[str, dict[str, Any]] = {
     "sweep": {
@@ -77,7 +80,7 @@ SWEEP_SCHEMA: dict[str, dict[str, Any]] = {
         "q0_num": None,
         "q0_points": None,
         "percent": 0.0,
-        "parameters": list(ARM_PARAMETERS),
+        "parameters": None,  # the plant's uncertain parameters to perturb (None: all of them)
         "spread_B_hat": 0.0,
         "spread_G_hat": 0.0,
         "spread_K": 0.0,
@@ -158,9 +161,11 @@ def angle(value, where) -> float:
     return _number(value, where)
 
 
-def _pair(value, where, read=angle) -> np.ndarray:
-    if not isinstance(value, list | tuple) or len(value) != 2:
-        raise ScenarioError(f"{where}: expected two values (q1, q2), got {value!r}")
+def _vector(value, where, d: int, stem: str, read=angle) -> np.ndarray:
+    """d numbers (the plant's start: an arm's q(0), a linear plant's x(0))."""
+    if not isinstance(value, list | tuple) or len(value) != d:
+        names = ", ".join(f"{stem}{i + 1}" for i in range(d))
+        raise ScenarioError(f"{where}: expected {'two' if d == 2 else d} values ({names}), got {value!r}")
     return np.array([read(v, f"{where}[{i}]") for i, v in enumerate(value)])
 
 
@@ -182,8 +187,14 @@ def _check_keys(table, known, where):
             raise ScenarioError(f"{where} {key}: unknown key (known: {', '.join(known)})")
 
 
-def _sample_settings(raw: dict, where: str) -> tuple[dict, Sampler, int | None]:
-    """Validate a [sample] table; returns (settings, sampler, number of q0 points or None)."""
+def _sample_settings(raw: dict, where: str, scenario: Scenario) -> tuple[dict, Sampler, int | None]:
+    """Validate a [sample] table for `scenario`'s plant; returns (settings, sampler,
+    number of q0 points or None). q0 keys set the plant's `start` (d numbers)."""
+    plant = scenario.plant
+    d = int(plant.start_of(np.asarray(scenario.initial.plant)).shape[0])
+    stem = plant.coordinate
+    vector = lambda value, w: _vector(value, w, d, stem)  # noqa: E731
+    uncertain = [f.name for f in plant.parameters if f.uncertain]
     _check_keys(raw, SWEEP_SCHEMA["sample"], where)
     get = lambda k: raw.get(k, SWEEP_SCHEMA["sample"][k])  # noqa: E731
     f = lambda k: f"{where} {k}"  # noqa: E731
@@ -201,40 +212,45 @@ def _sample_settings(raw: dict, where: str) -> tuple[dict, Sampler, int | None]:
     count = None
     low = high = None
     if kind in ("uniform", "grid"):
-        low, high = _pair(get("q0_low"), f("q0_low")), _pair(get("q0_high"), f("q0_high"))
+        low, high = vector(get("q0_low"), f("q0_low")), vector(get("q0_high"), f("q0_high"))
         if np.any(low > high):
             raise ScenarioError(f"{f('q0_high')}: must not be below q0_low, got {high.tolist()} < {low.tolist()}")
         s.update(q0_low=low.tolist(), q0_high=high.tolist())
     if kind == "grid":
         num = get("q0_num")
-        num = [num, num] if isinstance(num, int) and not isinstance(num, bool) else num
-        if not isinstance(num, list | tuple) or len(num) != 2:
-            raise ScenarioError(f"{f('q0_num')}: expected an integer or two (points along q1, q2), got {num!r}")
+        num = [num] * d if isinstance(num, int) and not isinstance(num, bool) else num
+        if not isinstance(num, list | tuple) or len(num) != d:
+            axes = ", ".join(f"{stem}{i + 1}" for i in range(d))
+            raise ScenarioError(f"{f('q0_num')}: expected an integer or {'two' if d == 2 else d} (points along {axes}), "
+                                f"got {num!r}")
         num = [_number(v, f"{f('q0_num')}[{i}]", integer=True) for i, v in enumerate(num)]
         for i, v in enumerate(num):
             if v <= 0:
-                raise ScenarioError(f"{f('q0_num')}[{i}]: empty grid, need at least one point along q{i + 1}, got {v}")
+                raise ScenarioError(f"{f('q0_num')}[{i}]: empty grid, need at least one point along {stem}{i + 1}, "
+                                    f"got {v}")
             if v == 1 and low[i] != high[i]:
-                raise ScenarioError(f"{f('q0_num')}[{i}]: one point along q{i + 1} needs q0_low = q0_high")
-        q1, q2 = np.linspace(low[0], high[0], num[0]), np.linspace(low[1], high[1], num[1])
-        grid = np.stack(np.meshgrid(q1, q2, indexing="ij"), -1).reshape(-1, 2)  # q1 varies slowest
+                raise ScenarioError(f"{f('q0_num')}[{i}]: one point along {stem}{i + 1} needs q0_low = q0_high")
+        if math.prod(num) > MAX_GRID:
+            raise ScenarioError(f"{f('q0_num')}: {math.prod(num):,} grid points, more than {MAX_GRID:,}")
+        axes = [np.linspace(low[i], high[i], num[i]) for i in range(d)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d)  # the first coordinate varies slowest
         s["q0_num"] = num
     if kind == "points":
         pts = get("q0_points")
         if not isinstance(pts, list):
-            raise ScenarioError(f"{f('q0_points')}: expected a list of (q1, q2) pairs")
+            raise ScenarioError(f"{f('q0_points')}: expected a list of starts ({d} values each)")
         if not pts:
-            raise ScenarioError(f"{f('q0_points')}: empty, need at least one (q1, q2) pair")
-        grid = np.stack([_pair(p, f"{f('q0_points')}[{i}]") for i, p in enumerate(pts)])
+            raise ScenarioError(f"{f('q0_points')}: empty, need at least one start")
+        grid = np.stack([vector(p, f"{f('q0_points')}[{i}]") for i, p in enumerate(pts)])
         s["q0_points"] = grid.tolist()
     if grid is not None:
         count = grid.shape[0]
     percent = _number(get("percent"), f("percent"), nonnegative=True)
     if percent >= 100:
         raise ScenarioError(f"{f('percent')}: must be below 100 (a parameter would reach zero), got {percent}")
-    params = get("parameters")
-    if not isinstance(params, list) or not params or any(p not in ARM_PARAMETERS for p in params):
-        raise ScenarioError(f"{f('parameters')}: expected a non-empty list from {list(ARM_PARAMETERS)}, got {params!r}")
+    params = uncertain if get("parameters") is None else get("parameters")
+    if not isinstance(params, list) or not params or any(p not in uncertain for p in params):
+        raise ScenarioError(f"{f('parameters')}: expected a non-empty list from {uncertain}, got {params!r}")
     if len(set(params)) != len(params):
         raise ScenarioError(f"{f('parameters')}: repeated names in {params!r}")
     s.update(percent=percent, parameters=list(params))
@@ -251,6 +267,10 @@ def _sample_settings(raw: dict, where: str) -> tuple[dict, Sampler, int | None]:
         spread_K=s["spread_K"],
     )
     return s, sampler, count
+
+
+def _layout(scenario: Scenario) -> tuple:
+    return scenario.plant.kind, scenario.design.A.shape[0], scenario.design.C.shape[0]
 
 
 def _scenario_dict(raw, where) -> dict:
@@ -272,8 +292,6 @@ def _build_scenario(raw: dict, where: str, steps_per_second: float) -> tuple[Sce
             "spread_G_hat, spread_K instead"
         )
     raw.pop("random_init", None)
-    if raw.get("plant", {}).get("kind", "two_link_arm") != "two_link_arm":
-        raise ScenarioError(f"{where} [plant] kind: sweeps sample the two-link arm; got {raw['plant']['kind']!r}")
     sim = raw.setdefault("simulation", {})
     if "max_steps" not in sim:
         t1 = sim.get("t1", SCENARIO_SCHEMA["simulation"]["t1"])
@@ -345,11 +363,14 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
         swhere = "[sample]" if "sample" not in craw else f"[cases.{cname}.sample] (merged with [sample])"
         if not isinstance(craw.get("sample", {}), dict):
             raise ScenarioError(f"[cases.{cname}.sample]: expected a table")
-        settings, sampler, count = _sample_settings(_merge(sample_raw, craw.get("sample", {})), swhere)
         merged = _merge(base_raw, scenario_raw)
         merged = _merge(merged, _scenario_dict(craw.get("scenario", {}), f"[cases.{cname}.scenario]"))
         swhere_sc = "[scenario]" if "scenario" not in craw else f"[cases.{cname}.scenario] (merged with [scenario])"
         scenario, merged = _build_scenario(merged, swhere_sc, steps_per_second)
+        if cases and _layout(cases[0].scenario) != _layout(scenario):
+            raise ScenarioError(f"{swhere_sc} [plant] kind: every case of a sweep needs the same plant kind and sizes "
+                                f"(one table), got {_layout(scenario)} and {_layout(cases[0].scenario)}")
+        settings, sampler, count = _sample_settings(_merge(sample_raw, craw.get("sample", {})), swhere, scenario)
         if count is not None:
             if n_given is not None and n_given != count:
                 raise ScenarioError(f"[sweep] n: q0 = {settings['q0']!r} defines {count} samples, got n = {n_given}")
@@ -420,14 +441,13 @@ def controller_design(design, controller: str):
 
 def sample_scenario_dict(case: Case, controller: str, sample) -> dict:
     """A scenario (the schema of `jaxadapt simulate`) reproducing one drawn sample:
-    its arm, q(0), initial estimates and controller. `sample` is a `Sample` for one
-    index (from `draw`)."""
+    its plant, initial state, initial estimates and controller. `sample` is a `Sample`
+    for one index (from `draw`)."""
     raw = copy.deepcopy(case.raw_scenario)
     plant = raw.setdefault("plant", {})
-    for k in ARM_PARAMETERS:
-        plant[k] = float(sample.values[k])
-    plant["q0"] = [float(sample.values["q1_0"]), float(sample.values["q2_0"])]
-    plant["qdot0"] = np.asarray(sample.initial.plant)[2:].tolist()
+    for k, v in sample.plant.uncertain().items():
+        plant[k] = np.asarray(v).tolist()
+    plant.update({k: np.asarray(v).tolist() for k, v in sample.plant.initial_values(np.asarray(sample.initial.plant)).items()})
     obs = raw.setdefault("observer", {})
     ctl = raw.setdefault("controller", {})
     obs["B_hat_init"] = np.asarray(sample.initial.B_hat).tolist()

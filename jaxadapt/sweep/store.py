@@ -39,14 +39,29 @@ FORMAT = 2
 #: what `jaxadapt sweep` writes into its folder (checked before it starts)
 OUTPUT_FILES = (MANIFEST, "rollouts.csv", "summary.json")
 OUTPUT_DIRS = ("chunks", "plots", "trajectories")
-#: the table's columns, in order (docs/sweeps.md explains each)
-SAMPLED = ("q1_0", "q2_0", "L1", "L2", "M1", "M2", "dB_hat0", "dG_hat0", "dK0")
+#: the table's columns, in order (docs/sweeps.md explains each): these, then the
+#: plant's sampled columns (`AbstractPlant.columns`: its start and its uncertain
+#: parameters; the arm: q1_0, q2_0, L1, L2, M1, M2), then DEVIATIONS and RESULTS
+FIXED = ("case", "controller", "index", "seed")
+#: relative Frobenius deviations of the initial estimates from the case's base estimates
+DEVIATIONS = ("dB_hat0", "dG_hat0", "dK0")
 RESULTS = (
     "status", "settled", "settling_time", "final_max_abs_y", "peak_abs_u", "int_y2", "int_u2", "max_norm_K",
     "min_certificate_margin", "final_B_error", "final_G_error", "B_hat_settled", "G_hat_settled", "K_settled",
     "t_final", "num_steps",
 )  # fmt: skip
-COLUMNS = ("case", "controller", "index", "seed", *SAMPLED, *RESULTS)
+
+
+def plant_columns(spec: SweepSpec) -> dict[str, str]:
+    """The plant's sampled columns with their plot labels (every case has the same plant kind)."""
+    sc = spec.cases[0].scenario
+    return type(sc.plant).columns(sc.design.A.shape[0], sc.design.C.shape[0])
+
+
+def columns(spec: SweepSpec) -> tuple[str, ...]:
+    """The table's columns, in order."""
+    return (*FIXED, *plant_columns(spec), *DEVIATIONS, *RESULTS)
+
 BOOLS = ("settled", "B_hat_settled", "G_hat_settled", "K_settled")
 INTS = ("index", "seed", "num_steps")
 
@@ -250,9 +265,10 @@ class Store:
             c["controller"] = np.full(stop - start, controller)
             c["seed"] = np.full(stop - start, self.spec.seed)
             parts.append(c)
-        cols = {key: np.concatenate([p[key] for p in parts]) for key in COLUMNS if key != "status"}
+        names = columns(self.spec)
+        cols = {key: np.concatenate([p[key] for p in parts]) for key in names if key != "status"}
         cols["status"] = np.array(STATUSES)[np.concatenate([p["status"] for p in parts])]
-        return {key: cols[key] for key in COLUMNS}
+        return {key: cols[key] for key in names}
 
     def write_table(self, rows: dict) -> Path:
         path = self.out / "rollouts.csv"
@@ -273,12 +289,13 @@ def _cell(key, v) -> str:
 
 
 def table_csv(rows: dict) -> str:
+    """The table as csv, its columns in the order of `rows` (`Store.rows` gives `columns`)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(COLUMNS)
+    w.writerow(list(rows))
     n = len(rows["index"])
     for i in range(n):
-        w.writerow([_cell(k, rows[k][i]) for k in COLUMNS])
+        w.writerow([_cell(k, rows[k][i]) for k in rows])
     return buf.getvalue()
 
 

@@ -31,12 +31,12 @@ SCHEMA: dict[str, dict[str, Any]] = {
     "problem": {"base": REQUIRED},
     "tunable": {
         "train": ["observer_poles", "reference_poles", "gamma_theta", "gamma_k", "sigma0", "K0"],
-        "observer_poles": [-3.0, -4.0, -5.0, -6.0],
-        "reference_poles": [-3.0, -3.0, -3.0, -3.0],
+        "observer_poles": None,  # n poles; None: -3, -4, ..., -(n + 2) (the paper's for n = 4)
+        "reference_poles": None,  # n poles; None: -3 each
         "hurwitz_margin": MARGIN,
     },
     "batch": {
-        "size": 64, "seed": 1, "resample": True, "q0_low": [-0.5, -0.5], "q0_high": [0.5, 0.5],
+        "size": 64, "seed": 1, "resample": True, "q0_low": None, "q0_high": None,
         "perturb": 0.3, "spread_B_hat": 0.2, "spread_G_hat": 0.2, "spread_K": 0.2,
     },
     "objective": {
@@ -137,7 +137,8 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     except ScenarioError as e:
         raise ScenarioError(f"[problem] base: {e}") from None
     if base.nominal is None:
-        raise ScenarioError("[problem] base: tuning needs a two-link-arm scenario")
+        raise ScenarioError(f"[problem] base: tuning needs a plant with a nominal model (an arm), "
+                            f"not kind {base.plant.kind!r}")
     try:
         check_output_matrix(base.design.C)
     except ValueError as e:
@@ -159,7 +160,9 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     margin = _number(get("tunable", "hurwitz_margin"), "[tunable] hurwitz_margin", positive=True)
     poles = {}
     for key in ("observer_poles", "reference_poles"):
-        poles[key] = _vector(get("tunable", key), _where("tunable", key), 4)
+        n = base.design.A.shape[0]
+        default = [-3.0 - i for i in range(n)] if key == "observer_poles" else [-3.0] * n
+        poles[key] = _vector(default if get("tunable", key) is None else get("tunable", key), _where("tunable", key), n)
         if np.any(poles[key] >= 0):
             raise ScenarioError(f"{_where('tunable', key)}: must be negative")
     cfg["tunable"] = {"train": list(train), **{k: v.tolist() for k, v in poles.items()}, "hurwitz_margin": margin}
@@ -192,15 +195,17 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     if not isinstance(get("batch", "resample"), bool):
         raise ScenarioError(f"[batch] resample: expected true or false, got {get('batch', 'resample')!r}")
     bc["resample"] = get("batch", "resample")
-    lo = _vector(get("batch", "q0_low"), "[batch] q0_low", 2)
-    hi = _vector(get("batch", "q0_high"), "[batch] q0_high", 2)
+    d = int(base.plant.start_of(np.asarray(base.initial.plant)).shape[0])
+    lo = _vector([-0.5] * d if get("batch", "q0_low") is None else get("batch", "q0_low"), "[batch] q0_low", d)
+    hi = _vector([0.5] * d if get("batch", "q0_high") is None else get("batch", "q0_high"), "[batch] q0_high", d)
     if np.any(hi < lo):
         raise ScenarioError("[batch] q0_high: must not be below q0_low")
     bc["q0_low"], bc["q0_high"] = lo.tolist(), hi.tolist()
     bc["perturb"] = _number(get("batch", "perturb"), "[batch] perturb", nonnegative=True, below=1.0)
     for key in ("spread_B_hat", "spread_G_hat", "spread_K"):
         bc[key] = _number(get("batch", key), f"[batch] {key}", nonnegative=True)
-    sampler = Sampler(q0_low=jnp.asarray(lo), q0_high=jnp.asarray(hi), perturb=bc["perturb"],
+    uncertain = tuple(f.name for f in base.plant.parameters if f.uncertain)
+    sampler = Sampler(q0_low=jnp.asarray(lo), q0_high=jnp.asarray(hi), perturb=bc["perturb"], perturb_keys=uncertain,
                       spread_B_hat=bc["spread_B_hat"], spread_G_hat=bc["spread_G_hat"], spread_K=bc["spread_K"])
 
     # ---- objective

@@ -198,9 +198,10 @@ def _rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reduce
 
 
 def check_output_matrix(C) -> None:
-    """The engine's certificate margin is plain arithmetic for at most 2 outputs."""
-    if np.asarray(C).shape[0] > 2:
-        raise ValueError("C: the tuning objective's certificate margin needs at most 2 outputs")
+    """The engine's certificate margin is plain arithmetic for at most 3 outputs
+    (`design.lambda_max_sym`)."""
+    if np.asarray(C).shape[0] > 3:
+        raise ValueError("C: the tuning objective's certificate margin needs at most 3 outputs")
 
 
 def aggregate(costs: Float[Array, " N"], alpha: float):

@@ -1,0 +1,63 @@
+"""An LTI plant already in the observer's form (2)."""
+
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from .._types import Array, Float
+from .base import AbstractPlant, Field
+
+
+class LinearPlant(AbstractPlant):
+    """x' = (A + G C) x + B u, y = C x: form (2) with the observer's (A, C).
+
+    A sweep scales every entry of G and B by its own U(1 - p, 1 + p) and samples x(0)."""
+
+    A: Float[Array, "n n"] = eqx.field(converter=jnp.asarray)
+    C: Float[Array, "m n"] = eqx.field(converter=jnp.asarray)
+    G: Float[Array, "n m"] = eqx.field(converter=jnp.asarray)
+    B: Float[Array, "n m"] = eqx.field(converter=jnp.asarray)
+
+    kind: ClassVar[str] = "linear"
+    parameters: ClassVar[tuple[Field, ...]] = (
+        Field("G", shape="n m", uncertain=True),
+        Field("B", shape="n m", uncertain=True),
+    )
+    initial: ClassVar[tuple[Field, ...]] = (Field("x0", None, "n"),)
+    start: ClassVar[str] = "x0"
+    coordinate: ClassVar[str] = "x"
+
+    def __check_init__(self):
+        n, m = self.A.shape[0], self.C.shape[0]
+        for name, shape in (("A", (n, n)), ("C", (m, n)), ("G", (n, m)), ("B", (n, m))):
+            if getattr(self, name).shape != shape:
+                raise ValueError(f"LinearPlant.{name} must have shape {shape}, got {getattr(self, name).shape}")
+        super().__check_init__()
+
+    @classmethod
+    def default_observer(cls):
+        """The paper's A, C (n = 4, m = 2), as for its arm."""
+        from .two_link_arm import TwoLinkArm
+
+        return TwoLinkArm.default_observer()
+
+    @classmethod
+    def build(cls, values, A, C):
+        return cls(A, C, values["G"], values["B"])
+
+    def vector_field(self, state, u):
+        return (self.A + self.G @ self.C) @ state + self.B @ u
+
+    def output(self, state):
+        return self.C @ state
+
+    def linearisation(self):
+        return self.A + self.G @ self.C, self.B, self.C
+
+    def truth(self, A, C):
+        return self.G, self.B, jnp.eye(self.A.shape[0], dtype=self.A.dtype)
+
+    @classmethod
+    def initial_state(cls, values):
+        return values["x0"]
