@@ -77,7 +77,9 @@ def sweep_copy(name: str, folder: Path, n: int | None = None) -> Path:
 def run_command(args, env_extra=None, cwd=None) -> dict:
     env = {**os.environ, **(env_extra or {})}
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "jaxadapt.cli", *args], env=env, cwd=cwd, capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxadapt.cli", *args], env=env, cwd=cwd, capture_output=True, text=True
+    )
     wall = time.perf_counter() - t0
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
@@ -101,8 +103,10 @@ def bench_sweeps(quick: bool, diffrax_n: int | None, work: Path) -> dict:
         (work / "sub").mkdir()
         ref_path = sweep_copy("perturb30", work / "sub", diffrax_n)
         ref_total = diffrax_n * len(raw["sweep"]["controllers"])
-    r = run_command(["sweep", str(ref_path), "--out", str(work / "out-diffrax"), "--engine", "diffrax"],
-                    {"JAXADAPT_CACHE_DIR": str(work / "cache-diffrax")})  # fmt: skip
+    r = run_command(
+        ["sweep", str(ref_path), "--out", str(work / "out-diffrax"), "--engine", "diffrax"],
+        {"JAXADAPT_CACHE_DIR": str(work / "cache-diffrax")},
+    )
     row = {"command": "jaxadapt sweep --engine diffrax (cold cache)", "rollouts": ref_total, **r}
     if ref_total != total:
         row["extrapolated_wall_s"] = r["wall_s"] * total / ref_total
@@ -122,9 +126,9 @@ def bench_metrics(quick: bool) -> dict:
     import jax
     import numpy as np
 
+    from jaxadapt.assemble import initial_state, make_loop
     from jaxadapt.engine import plant_axes, simulate_batch
     from jaxadapt.metrics import summary_reducer
-    from jaxadapt.setup import initial_state, make_loop
     from jaxadapt.sweep.runner import Runner
     from jaxadapt.sweep.spec import load_spec
 
@@ -155,8 +159,18 @@ def bench_metrics(quick: bool) -> dict:
             steps, _ = jax.block_until_ready(compiled(drawn.plant, drawn.initial))
             best = min(best, time.perf_counter() - t0)
         steps = int(np.sum(steps))
-        rows.append({"engine": label, "N": N, "lanes": L, "t1": float(ts[-1]), "compile_s": compile_s, "wall_s": best,
-                     "steps": steps, "us_per_rollout_step": best / steps * 1e6})  # fmt: skip
+        rows.append(
+            {
+                "engine": label,
+                "N": N,
+                "lanes": L,
+                "t1": float(ts[-1]),
+                "compile_s": compile_s,
+                "wall_s": best,
+                "steps": steps,
+                "us_per_rollout_step": best / steps * 1e6,
+            }
+        )
         print(label, f"{rows[-1]['us_per_rollout_step']:.3f} us/rollout-step, compile {compile_s:.1f} s", flush=True)
     return {"rows": rows, "ratio": rows[1]["us_per_rollout_step"] / rows[0]["us_per_rollout_step"]}
 
@@ -189,8 +203,10 @@ def bench_gradient(quick: bool) -> dict:
         return batch_loss(eqx.combine(p, static), batch, ts, integ, problem.objective)[0]
 
     out = {"N": N, "t1": float(ts[-1]), "integrator": f"{integ.solver} dt = {integ.dt}, {integ.batching}"}
-    for name, fn in (("forward", lambda: forward(params)),
-                     ("gradient", lambda: loss_and_grad(params, static, batch, ts, integ, problem.objective))):  # fmt: skip
+    for name, fn in (
+        ("forward", lambda: forward(params)),
+        ("gradient", lambda: loss_and_grad(params, static, batch, ts, integ, problem.objective)),
+    ):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         first = time.perf_counter() - t0
@@ -214,48 +230,87 @@ def bench_tune(quick: bool, work: Path) -> dict:
     raw["validate"]["chunk"] = 64
     raw["validate"]["switches"] = ["continuous"]
     path = write_toml(raw, work / "tune.toml")
-    r = run_command(["tune", str(path), "--out", str(work / "tune-out")], {"JAXADAPT_CACHE_DIR": str(work / "cache-tune")})
+    r = run_command(
+        ["tune", str(path), "--out", str(work / "tune-out")], {"JAXADAPT_CACHE_DIR": str(work / "cache-tune")}
+    )
     import csv
 
     hist = list(csv.DictReader(open(work / "tune-out" / "history.csv")))
     secs = [float(h["seconds"]) for h in hist]
-    return {"batch": raw["batch"]["size"], "iterations": len(secs), "seconds_per_iteration": secs,
-            "steady_s": min(secs[1:]) if len(secs) > 1 else secs[0], "command_wall_s": r["wall_s"]}  # fmt: skip
+    return {
+        "batch": raw["batch"]["size"],
+        "iterations": len(secs),
+        "seconds_per_iteration": secs,
+        "steady_s": min(secs[1:]) if len(secs) > 1 else secs[0],
+        "command_wall_s": r["wall_s"],
+    }
 
 
 def markdown(res: dict) -> str:
     s = res["sweep"]
-    lines = [f"# The commands, end to end ({res['date']})", "",
-             f"{res['machine']}", "", f"## `jaxadapt sweep` on {s['file']}, {s['rollouts']} rollouts", "",
-             "| command | rollouts | wall s | rollouts/s |", "|---|---|---|---|"]  # fmt: skip
+    lines = [
+        f"# The commands, end to end ({res['date']})",
+        "",
+        f"{res['machine']}",
+        "",
+        f"## `jaxadapt sweep` on {s['file']}, {s['rollouts']} rollouts",
+        "",
+        "| command | rollouts | wall s | rollouts/s |",
+        "|---|---|---|---|",
+    ]
     for r in s["rows"]:
-        extra = f" (extrapolated to {s['rollouts']}: {r['extrapolated_wall_s']:.0f} s)" if "extrapolated_wall_s" in r else ""
-        lines.append(f"| {r['command']} | {r['rollouts']} | {r['wall_s']:.1f}{extra} | {r['rollouts'] / r['wall_s']:.0f} |")
-    lines += ["", f"Speed-up of the engine over `--engine diffrax`: {s['speedup_cold']:.1f}x (cold cache), "
-              f"{s['speedup_warm']:.1f}x (warm cache)."]  # fmt: skip
+        extra = (
+            f" (extrapolated to {s['rollouts']}: {r['extrapolated_wall_s']:.0f} s)"
+            if "extrapolated_wall_s" in r
+            else ""
+        )
+        lines.append(
+            f"| {r['command']} | {r['rollouts']} | {r['wall_s']:.1f}{extra} | {r['rollouts'] / r['wall_s']:.0f} |"
+        )
+    lines += [
+        "",
+        f"Speed-up of the engine over `--engine diffrax`: {s['speedup_cold']:.1f}x (cold cache), "
+        f"{s['speedup_warm']:.1f}x (warm cache).",
+    ]
     if any("extrapolated_wall_s" in r for r in s["rows"]):
-        lines += ["The reference's time is its whole wall time scaled linearly, compilation included, so it "
-                  "overstates the reference by up to (scale - 1) x its compile time: the speed-ups are upper "
-                  "bounds by that much."]  # fmt: skip
+        lines += [
+            "The reference's time is its whole wall time scaled linearly, compilation included, so it "
+            "overstates the reference by up to (scale - 1) x its compile time: the speed-ups are upper "
+            "bounds by that much."
+        ]
     lines += [""]
     m = res["metrics"]
-    lines += ["## Metrics inside the engine", "", "| engine | N | lanes | compile s | wall s | us / rollout-step |",
-              "|---|---|---|---|---|---|"]  # fmt: skip
+    lines += [
+        "## Metrics inside the engine",
+        "",
+        "| engine | N | lanes | compile s | wall s | us / rollout-step |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in m["rows"]:
-        lines.append(f"| {r['engine']} | {r['N']} | {r['lanes']} | {r['compile_s']:.1f} | {r['wall_s']:.2f} "
-                     f"| {r['us_per_rollout_step']:.3f} |")
+        lines.append(
+            f"| {r['engine']} | {r['N']} | {r['lanes']} | {r['compile_s']:.1f} | {r['wall_s']:.2f} "
+            f"| {r['us_per_rollout_step']:.3f} |"
+        )
     lines += ["", f"Ratio with / without metrics: {m['ratio']:.2f} (target 1.3).", ""]
     g = res["gradient"]
-    lines += ["## One tuning gradient", "",
-              f"{g['N']} rollouts of {g['t1']:g} s ({g['integrator']}): forward {g['forward_s']:.2f} s, gradient "
-              f"{g['gradient_s']:.2f} s, ratio {g['ratio']:.2f} (target 5). Compile: forward {g['forward_compile_s']:.0f} s, "
-              f"gradient {g['gradient_compile_s']:.0f} s. Peak RSS after the gradient: {g['gradient_peak_rss_mb']:.0f} MB.",
-              ""]  # fmt: skip
+    lines += [
+        "## One tuning gradient",
+        "",
+        f"{g['N']} rollouts of {g['t1']:g} s ({g['integrator']}): forward {g['forward_s']:.2f} s, gradient "
+        f"{g['gradient_s']:.2f} s, ratio {g['ratio']:.2f} (target 5). Compile: forward {g['forward_compile_s']:.0f} s, "
+        f"gradient {g['gradient_compile_s']:.0f} s. Peak RSS after the gradient: {g['gradient_peak_rss_mb']:.0f} MB.",
+        "",
+    ]
     t = res.get("tune")
     if t:
-        lines += ["## `jaxadapt tune`", "", f"Batch {t['batch']}: seconds per iteration "
-                  f"{', '.join(f'{x:.1f}' for x in t['seconds_per_iteration'])} (the first compiles); "
-                  f"steady {t['steady_s']:.1f} s per iteration.", ""]  # fmt: skip
+        lines += [
+            "## `jaxadapt tune`",
+            "",
+            f"Batch {t['batch']}: seconds per iteration "
+            f"{', '.join(f'{x:.1f}' for x in t['seconds_per_iteration'])} (the first compiles); "
+            f"steady {t['steady_s']:.1f} s per iteration.",
+            "",
+        ]
     return "\n".join(lines)
 
 
@@ -270,9 +325,12 @@ def main(argv=None):
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    res = {"date": time.strftime("%Y-%m-%d %H:%M:%S"), "quick": a.quick,
-           "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; jax {jax.__version__}; "
-                      f"load average at start {os.getloadavg()}"}  # fmt: skip
+    res = {
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "quick": a.quick,
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; jax {jax.__version__}; "
+        f"load average at start {os.getloadavg()}",
+    }
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         if "sweep" not in skip:

@@ -31,8 +31,12 @@ def parse_args(argv=None):
     p.add_argument("--quick", action="store_true", help="small sizes and subsets (under two minutes)")
     p.add_argument("--devices", type=int, default=2, help="host devices for the sharded rows (default 2)")
     p.add_argument("--lanes", type=int, default=256, help="rollouts integrated at once per device")
-    p.add_argument("--sizes", type=lambda s: [int(x) for x in s.split(",")], default=None,
-                   help="batch sizes of the jaxadapt rows (default 1,10,100,1000,10000; quick: 1000)")
+    p.add_argument(
+        "--sizes",
+        type=lambda s: [int(x) for x in s.split(",")],
+        default=None,
+        help="batch sizes of the jaxadapt rows (default 1,10,100,1000,10000; quick: 1000)",
+    )
     p.add_argument("--out", type=Path, default=HERE / "results" / "latest.json")
     return p.parse_args(argv)
 
@@ -130,7 +134,10 @@ def main(argv=None):
     N_ACC = 8 if quick else 48  # accuracy subset (tight scipy reference)
     N_SCIPY = 2 if quick else 12  # timed scipy loop
     REPEATS = 1 if quick else 2
-    ADAPTIVE = {"float64": dict(solver="tsit5", rtol=1e-7, atol=1e-9), "float32": dict(solver="tsit5", rtol=1e-5, atol=1e-7)}
+    ADAPTIVE = {
+        "float64": dict(solver="tsit5", rtol=1e-7, atol=1e-9),
+        "float32": dict(solver="tsit5", rtol=1e-5, atol=1e-7),
+    }
     FIXED = dict(solver="rk4", dt=0.01)
     t_start = time.perf_counter()
     log = lambda *a: print(f"[{time.perf_counter() - t_start:6.1f}s]", *a, flush=True)  # noqa: E731
@@ -156,7 +163,9 @@ def main(argv=None):
 
     def plant_axes(tmpl):
         none = jax.tree_util.tree_map(lambda _: None, tmpl)
-        return eqx.tree_at(lambda lp: lp.plant, none, jax.tree_util.tree_map(lambda _: 0, tmpl.plant), is_leaf=lambda x: x is None)
+        return eqx.tree_at(
+            lambda lp: lp.plant, none, jax.tree_util.tree_map(lambda _: 0, tmpl.plant), is_leaf=lambda x: x is None
+        )
 
     def flat(state):
         """(N, 64) in ClosedLoopState order: the numpy model's layout. For full filters,
@@ -197,8 +206,9 @@ def main(argv=None):
             from jax.sharding import Mesh, PartitionSpec
 
             mesh = Mesh(np.array(devices[:n_devices]), ("batch",))
-            run = jax.shard_map(run, mesh=mesh, in_specs=PartitionSpec("batch"), out_specs=PartitionSpec("batch"),
-                                check_vma=False)  # fmt: skip
+            run = jax.shard_map(
+                run, mesh=mesh, in_specs=PartitionSpec("batch"), out_specs=PartitionSpec("batch"), check_vma=False
+            )
         return jax.jit(run)
 
     def plain_fn(integrator, realisation="reduced"):
@@ -219,18 +229,29 @@ def main(argv=None):
         status = np.asarray(status)
         k = min(n, N_ACC)
         row = {
-            "method": method, "dtype": dtype, "solver": integrator.solver,
-            "tol_or_dt": integrator.dt if integrator.dt is not None else integrator.rtol, "N": n,
-            "compile_s": round(t_compile, 3), "wall_s": round(wall, 4),
+            "method": method,
+            "dtype": dtype,
+            "solver": integrator.solver,
+            "tol_or_dt": integrator.dt if integrator.dt is not None else integrator.rtol,
+            "N": n,
+            "compile_s": round(t_compile, 3),
+            "wall_s": round(wall, 4),
             "us_per_rollout_step": round(wall / max(int(steps.sum()), 1) * 1e6, 4),
-            "rollouts_per_s": round(n / wall, 2), "mean_steps": round(float(steps.mean()), 1),
-            "max_steps": int(steps.max()), "diverged": int(np.sum(status == 1)),
-            "peak_rss_mb": round(rss, 1), "xla_temp_mb": None if temp is None else round(temp, 1),
-            "_final_subset": flat(out_state)[:k], "_status_subset": status[:k], **extra,
-        }  # fmt: skip
+            "rollouts_per_s": round(n / wall, 2),
+            "mean_steps": round(float(steps.mean()), 1),
+            "max_steps": int(steps.max()),
+            "diverged": int(np.sum(status == 1)),
+            "peak_rss_mb": round(rss, 1),
+            "xla_temp_mb": None if temp is None else round(temp, 1),
+            "_final_subset": flat(out_state)[:k],
+            "_status_subset": status[:k],
+            **extra,
+        }
         rows.append(row)
-        log(f"{method:28s} {dtype} {integrator.solver:5s} N={n:6d}: compile {t_compile:6.1f}s wall {wall:8.3f}s "
-            f"{row['us_per_rollout_step']:8.3f} us/rollout-step  {row['rollouts_per_s']:10.1f} rollouts/s")  # fmt: skip
+        log(
+            f"{method:28s} {dtype} {integrator.solver:5s} N={n:6d}: compile {t_compile:6.1f}s wall {wall:8.3f}s "
+            f"{row['us_per_rollout_step']:8.3f} us/rollout-step  {row['rollouts_per_s']:10.1f} rollouts/s"
+        )
         return row
 
     def run_fast(integrator, dtype, n, n_devices=1, method=None, realisation="reduced"):
@@ -241,8 +262,21 @@ def main(argv=None):
         name = method or ("jaxadapt simulate_batch" + (f" x{n_devices} devices" if n_devices > 1 else ""))
         if realisation != "reduced":
             name += f" ({realisation} filters)"
-        return record(name, jnp.dtype(dtype).name, integrator, n, t_c, wall, out.final, out.status, out.num_steps, rss, temp,
-                      lanes=lanes, devices=n_devices)  # fmt: skip
+        return record(
+            name,
+            jnp.dtype(dtype).name,
+            integrator,
+            n,
+            t_c,
+            wall,
+            out.final,
+            out.status,
+            out.num_steps,
+            rss,
+            temp,
+            lanes=lanes,
+            devices=n_devices,
+        )
 
     def run_plain(integrator, n, batching, realisation="reduced"):
         fn = plain_fn(Integrator(**{**_integrator_kwargs(integrator), "batching": batching}), realisation)
@@ -255,21 +289,39 @@ def main(argv=None):
         return {k: getattr(i, k) for k in ("solver", "rtol", "atol", "dt", "max_steps", "y_max", "state_max")}
 
     env = {
-        "jax": jax.__version__, "jaxlib": jaxlib.__version__, "diffrax": __import__("diffrax").__version__,
-        "numpy": np.__version__, "scipy": __import__("scipy").__version__, "python": platform.python_version(),
-        "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""), "cpu": cpu_model(), "cores": os.cpu_count(),
-        "devices": len(devices), "load_average_start": load_average(), "quick": quick,
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "diffrax": __import__("diffrax").__version__,
+        "numpy": np.__version__,
+        "scipy": __import__("scipy").__version__,
+        "python": platform.python_version(),
+        "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "devices": len(devices),
+        "load_average_start": load_average(),
+        "quick": quick,
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-    }  # fmt: skip
+    }
     try:
-        env["git"] = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                    cwd=HERE).stdout.strip()  # fmt: skip
+        env["git"] = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE
+        ).stdout.strip()
     except OSError:
         pass
     results["env"] = env
-    results["workload"] = {"scenario": "fig5.toml", "t1": T, "perturb": 0.3, "q0_box": [-BOX, BOX], "seed": 0,
-                           "realisation": "reduced", "states": 64, "adaptive": ADAPTIVE, "fixed": FIXED,
-                           "lanes": args.lanes}  # fmt: skip
+    results["workload"] = {
+        "scenario": "fig5.toml",
+        "t1": T,
+        "perturb": 0.3,
+        "q0_box": [-BOX, BOX],
+        "seed": 0,
+        "realisation": "reduced",
+        "states": 64,
+        "adaptive": ADAPTIVE,
+        "fixed": FIXED,
+        "lanes": args.lanes,
+    }
     log("env", env)
 
     # ---------------------------------------------------------------- 1. reference and agreement
@@ -278,14 +330,24 @@ def main(argv=None):
     for i in range(N_ACC):
         ref[i], ref_status[i], _ = solve_one(npl, x0_all[i], arms[i], T, 1e-12, 1e-14)
     ok_ref = ref_status == 0
-    results["accuracy"]["reference"] = {"method": "scipy DOP853 rtol 1e-12 atol 1e-14 (numpy model)", "N": N_ACC,
-                                        "diverged": int(np.sum(~ok_ref))}  # fmt: skip
+    results["accuracy"]["reference"] = {
+        "method": "scipy DOP853 rtol 1e-12 atol 1e-14 (numpy model)",
+        "N": N_ACC,
+        "diverged": int(np.sum(~ok_ref)),
+    }
 
     # agreement at the same fixed step: numpy batch RK4 vs jaxadapt RK4 over 2 s
     n_chk = 64 if not quick else 16
     plants_c, s0_c = batch(n_chk, jnp.float64)
-    short = jax.jit(lambda p, s: simulate_batch(eqx.tree_at(lambda lp: lp.plant, template64, p), s, 2.0, Integrator(**FIXED),
-                                                loop_axes=plant_axes(template64)))(plants_c, s0_c)  # fmt: skip
+    short = jax.jit(
+        lambda p, s: simulate_batch(
+            eqx.tree_at(lambda lp: lp.plant, template64, p),
+            s,
+            2.0,
+            Integrator(**FIXED),
+            loop_axes=plant_axes(template64),
+        )
+    )(plants_c, s0_c)
     X_np, _ = rk4_batch(npl, x0_all[:n_chk], arms[:n_chk], 2.0, FIXED["dt"])
     ok = np.asarray(short.status) == 0
     results["checks"]["rk4_numpy_vs_jaxadapt_2s"] = error(flat(short.final), X_np, ok)
@@ -324,8 +386,15 @@ def main(argv=None):
     rk4_errors = {}
     plants_a, s0_a = batch(N_ACC, jnp.float64)
     for h in (0.01,) if quick else (0.01, 0.005, 0.0025, 0.00125):
-        out = jax.jit(lambda p, s: simulate_batch(eqx.tree_at(lambda lp: lp.plant, template64, p), s, T,
-                                                  Integrator(solver="rk4", dt=h), loop_axes=plant_axes(template64)))(plants_a, s0_a)  # fmt: skip
+        out = jax.jit(
+            lambda p, s: simulate_batch(
+                eqx.tree_at(lambda lp: lp.plant, template64, p),
+                s,
+                T,
+                Integrator(solver="rk4", dt=h),
+                loop_axes=plant_axes(template64),
+            )
+        )(plants_a, s0_a)
         rk4_errors[h] = error(flat(out.final), ref, ok_ref & (np.asarray(out.status) == 0))
         if rk4_errors[h] <= 1e-6:
             break
@@ -351,9 +420,17 @@ def main(argv=None):
     for i in range(N_SCIPY):
         nfev += solve_one(npl, x0_all[i], arms[i], T, *scipy_tol)[2]
     scipy_per_rollout = (time.perf_counter() - t) / N_SCIPY
-    results["baselines"] = {"scipy": {"method": "scipy.integrate.solve_ivp DOP853 loop, numpy rhs", "rtol": scipy_tol[0],
-                                      "atol": scipy_tol[1], "rollouts_timed": N_SCIPY, "s_per_rollout": scipy_per_rollout,
-                                      "rhs_evals_per_rollout": nfev / N_SCIPY, "error_vs_ref": e}}  # fmt: skip
+    results["baselines"] = {
+        "scipy": {
+            "method": "scipy.integrate.solve_ivp DOP853 loop, numpy rhs",
+            "rtol": scipy_tol[0],
+            "atol": scipy_tol[1],
+            "rollouts_timed": N_SCIPY,
+            "s_per_rollout": scipy_per_rollout,
+            "rhs_evals_per_rollout": nfev / N_SCIPY,
+            "error_vs_ref": e,
+        }
+    }
     log(f"scipy DOP853 loop (rtol {scipy_tol[0]}): {scipy_per_rollout:.3f} s/rollout, error {e:.2e}")
 
     # ---------------------------------------------------------------- 4. numpy batch RK4
@@ -363,8 +440,13 @@ def main(argv=None):
     _, steps = rk4_batch(npl, x0_all[:n_np], arms[:n_np], t_np, FIXED["dt"])
     wall = time.perf_counter() - t
     np_us = wall / (n_np * steps) * 1e6
-    results["baselines"]["numpy_rk4"] = {"method": "hand-vectorised numpy RK4 on (N, 64)", "N": n_np, "h": FIXED["dt"],
-                                         "horizon_timed": t_np, "us_per_rollout_step": np_us}  # fmt: skip
+    results["baselines"]["numpy_rk4"] = {
+        "method": "hand-vectorised numpy RK4 on (N, 64)",
+        "N": n_np,
+        "h": FIXED["dt"],
+        "horizon_timed": t_np,
+        "us_per_rollout_step": np_us,
+    }
     log(f"numpy batch RK4: {np_us:.3f} us/rollout-step (N={n_np}, h={FIXED['dt']})")
 
     # ---------------------------------------------------------------- 5. gradient vs forward
@@ -379,8 +461,14 @@ def main(argv=None):
         integ = Integrator(**ADAPTIVE["float64"], batching=batching)
 
         def one(p, s):
-            r = simulate(eqx.tree_at(lambda lp: lp.plant, loop, p), s, ts_g, integ,
-                         saveat_fn=lambda t, x, a: jnp.sum(x.plant[:2] ** 2), adjoint=adjoint)  # fmt: skip
+            r = simulate(
+                eqx.tree_at(lambda lp: lp.plant, loop, p),
+                s,
+                ts_g,
+                integ,
+                saveat_fn=lambda t, x, a: jnp.sum(x.plant[:2] ** 2),
+                adjoint=adjoint,
+            )
             return jnp.trapezoid(r.states, ts_g)
 
         return jnp.mean(jax.vmap(one)(plants_g, s0_g))
@@ -388,11 +476,15 @@ def main(argv=None):
     gammas = (jnp.asarray(1.0), jnp.asarray(1.0))
     grads = {}
     reverse, forward_mode = diffrax.RecursiveCheckpointAdjoint(), diffrax.ForwardMode()
-    variants = [("reverse (jax.grad), vmap", "vmap", reverse, jax.grad),
-                ("forward (jax.jacfwd), vmap", "vmap", forward_mode, jax.jacfwd)]  # fmt: skip
+    variants = [
+        ("reverse (jax.grad), vmap", "vmap", reverse, jax.grad),
+        ("forward (jax.jacfwd), vmap", "vmap", forward_mode, jax.jacfwd),
+    ]
     if not quick:
-        variants += [("reverse (jax.grad), unrolled", "unrolled", reverse, jax.grad),
-                     ("forward (jax.jacfwd), unrolled", "unrolled", forward_mode, jax.jacfwd)]  # fmt: skip
+        variants += [
+            ("reverse (jax.grad), unrolled", "unrolled", reverse, jax.grad),
+            ("forward (jax.jacfwd), unrolled", "unrolled", forward_mode, jax.jacfwd),
+        ]
     forwards = {}
     for name, batching, adjoint, diff in variants:
         if batching not in forwards:
@@ -401,11 +493,22 @@ def main(argv=None):
         tc_f, w_f, v_f, _, _ = forwards[batching]
         grd = jax.jit(diff(lambda g, b=batching, a=adjoint: batch_loss(g, b, a)))
         tc_g, w_g, v_g, rss_g, _ = timed(grd, gammas, repeats=REPEATS)
-        grads[name] = {"N": n_g, "t1": t_g, "forward_s": w_f, "gradient_s": w_g, "ratio": w_g / w_f,
-                       "compile_forward_s": tc_f, "compile_gradient_s": tc_g, "peak_rss_mb": rss_g,
-                       "loss": float(v_f), "grad": [float(x) for x in v_g]}  # fmt: skip
-        log(f"gradient {name}: forward {w_f:.3f}s gradient {w_g:.3f}s ratio {w_g / w_f:.2f} "
-            f"(compile {tc_f:.1f}s / {tc_g:.1f}s)")  # fmt: skip
+        grads[name] = {
+            "N": n_g,
+            "t1": t_g,
+            "forward_s": w_f,
+            "gradient_s": w_g,
+            "ratio": w_g / w_f,
+            "compile_forward_s": tc_f,
+            "compile_gradient_s": tc_g,
+            "peak_rss_mb": rss_g,
+            "loss": float(v_f),
+            "grad": [float(x) for x in v_g],
+        }
+        log(
+            f"gradient {name}: forward {w_f:.3f}s gradient {w_g:.3f}s ratio {w_g / w_f:.2f} "
+            f"(compile {tc_f:.1f}s / {tc_g:.1f}s)"
+        )
     for g in grads.values():  # every way of differentiating gives the same gradient
         np.testing.assert_allclose(g["grad"], grads["reverse (jax.grad), vmap"]["grad"], rtol=1e-6)
     results["gradient"] = grads
@@ -455,19 +558,26 @@ def main(argv=None):
             from jax.sharding import Mesh, PartitionSpec
 
             mesh = Mesh(np.array(devices[:n_devices]), ("batch",))
-            run = jax.shard_map(run, mesh=mesh, in_specs=PartitionSpec("batch"), out_specs=PartitionSpec("batch"),
-                                check_vma=False)  # fmt: skip
+            run = jax.shard_map(
+                run, mesh=mesh, in_specs=PartitionSpec("batch"), out_specs=PartitionSpec("batch"), check_vma=False
+            )
         _, wall, _, _, _ = timed(jax.jit(run), x, repeats=3)
         return n_devices * 200 * 64 * (16 * 2 + 1) * lanes / wall
 
     rate1 = fma_rate(1)
     rate_all = fma_rate(len(devices)) if len(devices) > 1 else rate1
-    results["arithmetic"] = {"flops_per_vf_unrolled": flops_vf, "flops_per_vf_vmap": flops_vf_plain,
-                             "transcendentals_per_vf": vf_unrolled.cost_analysis().get("transcendentals", 0) / lanes,
-                             "flops_per_step": {"tsit5": step_flops("tsit5", True), "rk4": step_flops("rk4", False)},
-                             "fma_rate_gflops_1_device": rate1 / 1e9, "fma_rate_gflops_all_devices": rate_all / 1e9}  # fmt: skip
-    log(f"arithmetic: {flops_vf:.0f} flops per vector field (vmap form {flops_vf_plain:.0f}); "
-        f"FMA rate {rate1 / 1e9:.1f} GFLOP/s on 1 device, {rate_all / 1e9:.1f} on {len(devices)}")  # fmt: skip
+    results["arithmetic"] = {
+        "flops_per_vf_unrolled": flops_vf,
+        "flops_per_vf_vmap": flops_vf_plain,
+        "transcendentals_per_vf": vf_unrolled.cost_analysis().get("transcendentals", 0) / lanes,
+        "flops_per_step": {"tsit5": step_flops("tsit5", True), "rk4": step_flops("rk4", False)},
+        "fma_rate_gflops_1_device": rate1 / 1e9,
+        "fma_rate_gflops_all_devices": rate_all / 1e9,
+    }
+    log(
+        f"arithmetic: {flops_vf:.0f} flops per vector field (vmap form {flops_vf_plain:.0f}); "
+        f"FMA rate {rate1 / 1e9:.1f} GFLOP/s on 1 device, {rate_all / 1e9:.1f} on {len(devices)}"
+    )
     for row in rows:
         if row["method"].startswith("jaxadapt simulate_batch"):
             rate = rate_all if row.get("devices", 1) > 1 else rate1
@@ -477,10 +587,20 @@ def main(argv=None):
 
     # ---------------------------------------------------------------- 7. targets, as ratios
     def find(method, dtype, solver, n):
-        return next((r for r in rows if r["method"] == method and r["dtype"] == dtype and r["solver"] == solver
-                     and r["N"] == n), None)  # fmt: skip
+        return next(
+            (
+                r
+                for r in rows
+                if r["method"] == method and r["dtype"] == dtype and r["solver"] == solver and r["N"] == n
+            ),
+            None,
+        )
 
-    head = find(f"jaxadapt simulate_batch x{len(devices)} devices", "float64", "tsit5", N_MAX) if len(devices) > 1 else None
+    head = (
+        find(f"jaxadapt simulate_batch x{len(devices)} devices", "float64", "tsit5", N_MAX)
+        if len(devices) > 1
+        else None
+    )
     head1 = find("jaxadapt simulate_batch", "float64", "tsit5", N_MAX)
     head = head or head1
     rk4_fast = find("jaxadapt simulate_batch", "float64", "rk4", max(n for n in SIZES if n <= 1000))
@@ -491,23 +611,41 @@ def main(argv=None):
     scipy_10k = scipy_per_rollout * 10000
     tg_rev, tg_fwd = grads["reverse (jax.grad), vmap"], grads["forward (jax.jacfwd), vmap"]
     results["targets"] = {
-        "headline": {"method": head["method"], "N": head["N"], "wall_s": head["wall_s"],
-                     "final_error_vs_ref": head["final_error_vs_ref"]},
-        "wall_10k_float64_matched_s": {"value": wall_10k, "target": 8.0, "met": wall_10k <= 8.0,
-                                       "extrapolated_from_N": head["N"]},
+        "headline": {
+            "method": head["method"],
+            "N": head["N"],
+            "wall_s": head["wall_s"],
+            "final_error_vs_ref": head["final_error_vs_ref"],
+        },
+        "wall_10k_float64_matched_s": {
+            "value": wall_10k,
+            "target": 8.0,
+            "met": wall_10k <= 8.0,
+            "extrapolated_from_N": head["N"],
+        },
         "speedup_vs_scipy_loop": {"value": scipy_10k / wall_10k, "target": 100.0, "met": scipy_10k / wall_10k >= 100},
-        "speedup_vs_numpy_rk4_matched": {"value": numpy_10k_matched / wall_10k, "target": 10.0,
-                                         "met": numpy_10k_matched / wall_10k >= 10, "numpy_h": h_matched},
-        "speedup_vs_numpy_rk4_same_step": {"value": np_us / rk4_fast["us_per_rollout_step"],
-                                           "jaxadapt_rk4_us": rk4_fast["us_per_rollout_step"], "numpy_rk4_us": np_us},
+        "speedup_vs_numpy_rk4_matched": {
+            "value": numpy_10k_matched / wall_10k,
+            "target": 10.0,
+            "met": numpy_10k_matched / wall_10k >= 10,
+            "numpy_h": h_matched,
+        },
+        "speedup_vs_numpy_rk4_same_step": {
+            "value": np_us / rk4_fast["us_per_rollout_step"],
+            "jaxadapt_rk4_us": rk4_fast["us_per_rollout_step"],
+            "numpy_rk4_us": np_us,
+        },
         "gradient_over_forward_reverse_mode": {"value": tg_rev["ratio"], "target": 5.0, "met": tg_rev["ratio"] <= 5.0},
         "gradient_over_forward_forward_mode": {"value": tg_fwd["ratio"], "target": 5.0, "met": tg_fwd["ratio"] <= 5.0},
         "compile_s_headline": {"value": head["compile_s"], "target": 30.0, "met": head["compile_s"] < 30.0},
         "ratio_to_arithmetic_limit_rk4": {"value": rk4_fast.get("ratio_to_limit"), "target": 2.0},
         "ratio_to_arithmetic_limit_tsit5": {"value": head.get("ratio_to_limit"), "target": 2.0},
-        "matched_accuracy_error": {"value": head["final_error_vs_ref"], "target": 1e-6,
-                                   "met": head["final_error_vs_ref"] <= 1e-6},
-    }  # fmt: skip
+        "matched_accuracy_error": {
+            "value": head["final_error_vs_ref"],
+            "target": 1e-6,
+            "met": head["final_error_vs_ref"] <= 1e-6,
+        },
+    }
     results["env"]["load_average_end"] = load_average()
     results["env"]["total_s"] = time.perf_counter() - t_start
 
@@ -558,20 +696,28 @@ def markdown(results) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     for k, g in results["gradient"].items():
-        lines.append(f"| {k} | {g['N']} | {g['t1']} | {g['forward_s']:.3f} | {g['gradient_s']:.3f} "
-                     f"| {g['ratio']:.2f} | {g['compile_forward_s']:.1f} / {g['compile_gradient_s']:.1f} |")  # fmt: skip
+        lines.append(
+            f"| {k} | {g['N']} | {g['t1']} | {g['forward_s']:.3f} | {g['gradient_s']:.3f} "
+            f"| {g['ratio']:.2f} | {g['compile_forward_s']:.1f} / {g['compile_gradient_s']:.1f} |"
+        )
     lines += ["", "| target | value | target | met |", "|---|---|---|---|"]
     for k, t in results["targets"].items():
         if k == "headline":
             continue
         v = t.get("value")
-        lines.append(f"| {k} | {v:.3g} | {t.get('target', '')} | {t.get('met', '')} |" if v is not None else f"| {k} | - | | |")
+        lines.append(
+            f"| {k} | {v:.3g} | {t.get('target', '')} | {t.get('met', '')} |" if v is not None else f"| {k} | - | | |"
+        )
     a = results["arithmetic"]
-    lines += ["", f"Arithmetic: {a['flops_per_vf_unrolled']:.0f} flops per vector-field evaluation in the unrolled form "
-              f"({a['flops_per_vf_vmap']:.0f} in the vmapped form), {a['transcendentals_per_vf']:.0f} transcendentals; "
-              f"per step {a['flops_per_step']['tsit5']:.0f} (Tsit5) and {a['flops_per_step']['rk4']:.0f} (RK4); "
-              f"sustained FMA rate {a['fma_rate_gflops_1_device']:.1f} GFLOP/s (1 device), "
-              f"{a['fma_rate_gflops_all_devices']:.1f} GFLOP/s (all devices).", ""]  # fmt: skip
+    lines += [
+        "",
+        f"Arithmetic: {a['flops_per_vf_unrolled']:.0f} flops per vector-field evaluation in the unrolled form "
+        f"({a['flops_per_vf_vmap']:.0f} in the vmapped form), {a['transcendentals_per_vf']:.0f} transcendentals; "
+        f"per step {a['flops_per_step']['tsit5']:.0f} (Tsit5) and {a['flops_per_step']['rk4']:.0f} (RK4); "
+        f"sustained FMA rate {a['fma_rate_gflops_1_device']:.1f} GFLOP/s (1 device), "
+        f"{a['fma_rate_gflops_all_devices']:.1f} GFLOP/s (all devices).",
+        "",
+    ]
     return "\n".join(lines)
 
 

@@ -68,14 +68,25 @@ def main(argv=None) -> int:
         U = G / norms[:, None]
         k = len(G)
         cos = [float(U[i] @ U[j]) for i in range(k) for j in range(i + 1, k)]
-        row = {"t1": T, "batches": k, "size": a.size, "mean_cosine": float(np.mean(cos)), "cosines": cos,
-               "mean_gradient_over_mean_norm": float(np.linalg.norm(G.mean(0)) / norms.mean()),
-               "independent_level": 1 / np.sqrt(k), "norms": norms.tolist(), "fallen": fallen,
-               "seconds": time.perf_counter() - t0}  # fmt: skip
+        row = {
+            "t1": T,
+            "batches": k,
+            "size": a.size,
+            "mean_cosine": float(np.mean(cos)),
+            "cosines": cos,
+            "mean_gradient_over_mean_norm": float(np.linalg.norm(G.mean(0)) / norms.mean()),
+            "independent_level": 1 / np.sqrt(k),
+            "norms": norms.tolist(),
+            "fallen": fallen,
+            "seconds": time.perf_counter() - t0,
+        }
         rows.append(row)
-        print(f"T = {T:4.1f} s: mean cosine {row['mean_cosine']:+.3f}, |mean g| / mean |g| "
-              f"{row['mean_gradient_over_mean_norm']:.3f} (independent: {1 / np.sqrt(k):.3f}), norms "
-              f"{', '.join(f'{x:.3g}' for x in norms)}, fallen {', '.join(f'{x:.2f}' for x in fallen)}", flush=True)
+        print(
+            f"T = {T:4.1f} s: mean cosine {row['mean_cosine']:+.3f}, |mean g| / mean |g| "
+            f"{row['mean_gradient_over_mean_norm']:.3f} (independent: {1 / np.sqrt(k):.3f}), norms "
+            f"{', '.join(f'{x:.3g}' for x in norms)}, fallen {', '.join(f'{x:.2f}' for x in fallen)}",
+            flush=True,
+        )
     if a.out:
         Path(a.out).write_text(json.dumps({"file": a.file, "rows": rows}, indent=2))
     return 0

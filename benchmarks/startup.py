@@ -104,8 +104,20 @@ def child(scenario: str, out: str) -> None:
     wall["import"], cpu["import"] = t_imported - t_start, c_imported - c_start
     wall["rest"] = (t_end - t0) - wall["load"] - wall["solve"] - wall["write"]
     cpu["rest"] = (c_end - c0) - cpu["load"] - cpu["solve"] - cpu["write"]
-    print(json.dumps({"code": code, "total": t_end - t_start, "total_cpu": c_end - c_start, "wall": wall, "cpu": cpu,
-                      "events": events, "cache": cache_hits, "jax": jax.__version__}))
+    print(
+        json.dumps(
+            {
+                "code": code,
+                "total": t_end - t_start,
+                "total_cpu": c_end - c_start,
+                "wall": wall,
+                "cpu": cpu,
+                "events": events,
+                "cache": cache_hits,
+                "jax": jax.__version__,
+            }
+        )
+    )
 
 
 def _run(cmd, env, root=ROOT):
@@ -162,26 +174,40 @@ def _best(runs: list[dict]) -> dict:
 
 def table(best: dict) -> str:
     f, s = best["first"], best["second"]
-    lines = ["| phase | first run: wall (CPU) s | second run: wall (CPU) s | programs compiled or loaded (first, second) |",
-             "|---|---|---|---|"]
+    lines = [
+        "| phase | first run: wall (CPU) s | second run: wall (CPU) s | programs compiled or loaded (first, second) |",
+        "|---|---|---|---|",
+    ]
     for phase in PHASES:
         progs = f"{f['events'][phase]['programs']}, {s['events'][phase]['programs']}"
-        lines.append(f"| {phase} | {f['wall'][phase]:.2f} ({f['cpu'][phase]:.2f}) | "
-                     f"{s['wall'][phase]:.2f} ({s['cpu'][phase]:.2f}) | {progs} |")
+        lines.append(
+            f"| {phase} | {f['wall'][phase]:.2f} ({f['cpu'][phase]:.2f}) | "
+            f"{s['wall'][phase]:.2f} ({s['cpu'][phase]:.2f}) | {progs} |"
+        )
         if phase in ("load", "solve"):
             for name in EVENTS.values():
-                lines.append(f"| &nbsp;&nbsp;{phase}: {name} | {f['events'][phase][name]:.2f} | "
-                             f"{s['events'][phase][name]:.2f} | |")
-    lines.append(f"| **in-process total (after interpreter start)** | **{f['total']:.2f}** ({f['total_cpu']:.2f}) | "
-                 f"**{s['total']:.2f}** ({s['total_cpu']:.2f}) | |")
-    lines.append(f"| the same process, timed from outside | {f['outside_wall']:.2f} ({f['outside_cpu']:.2f}) | "
-                 f"{s['outside_wall']:.2f} ({s['outside_cpu']:.2f}) | |")
+                lines.append(
+                    f"| &nbsp;&nbsp;{phase}: {name} | {f['events'][phase][name]:.2f} | "
+                    f"{s['events'][phase][name]:.2f} | |"
+                )
+    lines.append(
+        f"| **in-process total (after interpreter start)** | **{f['total']:.2f}** ({f['total_cpu']:.2f}) | "
+        f"**{s['total']:.2f}** ({s['total_cpu']:.2f}) | |"
+    )
+    lines.append(
+        f"| the same process, timed from outside | {f['outside_wall']:.2f} ({f['outside_cpu']:.2f}) | "
+        f"{s['outside_wall']:.2f} ({s['outside_cpu']:.2f}) | |"
+    )
     if "plain" in best:
         p = best["plain"]
-        lines.append(f"| **`python -m jaxadapt.cli simulate`, from outside** | **{p['first']:.2f}** "
-                     f"({p['first_cpu']:.2f}) | **{p['second']:.2f}** ({p['second_cpu']:.2f}) | |")
-    lines.append(f"\ncache: {best['cache_files']} files, {best['cache_bytes'] / 1e6:.2f} MB; "
-                 f"second run cache hits {best['second']['cache']['hits']}, misses {best['second']['cache']['misses']}")
+        lines.append(
+            f"| **`python -m jaxadapt.cli simulate`, from outside** | **{p['first']:.2f}** "
+            f"({p['first_cpu']:.2f}) | **{p['second']:.2f}** ({p['second_cpu']:.2f}) | |"
+        )
+    lines.append(
+        f"\ncache: {best['cache_files']} files, {best['cache_bytes'] / 1e6:.2f} MB; "
+        f"second run cache hits {best['second']['cache']['hits']}, misses {best['second']['cache']['misses']}"
+    )
     return "\n".join(lines)
 
 
@@ -194,7 +220,9 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--out", type=Path, default=HERE / "results" / "startup.json")
     p.add_argument("--no-plain", action="store_true", help="skip the plain (uninstrumented) pair of runs")
-    p.add_argument("--root", type=Path, default=ROOT, help="the checkout whose jaxadapt is measured (default: this one)")
+    p.add_argument(
+        "--root", type=Path, default=ROOT, help="the checkout whose jaxadapt is measured (default: this one)"
+    )
     args = p.parse_args()
     runs = [measure(args.scenario.resolve(), not args.no_plain, args.root.resolve()) for _ in range(args.repeats)]
     best = _best(runs)
@@ -206,9 +234,14 @@ def main() -> int:
         "best": best,
         "runs": runs,
         "table_md": text,
-        "env": {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
-                "load_average": os.getloadavg(), "JAXADAPT_CACHE": os.environ.get("JAXADAPT_CACHE"),
-                "time": time.strftime("%Y-%m-%d %H:%M:%S")},
+        "env": {
+            "python": platform.python_version(),
+            "machine": platform.machine(),
+            "cpus": os.cpu_count(),
+            "load_average": os.getloadavg(),
+            "JAXADAPT_CACHE": os.environ.get("JAXADAPT_CACHE"),
+            "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+        },
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")

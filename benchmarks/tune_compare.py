@@ -44,13 +44,16 @@ from bench_commands import write_toml  # noqa: E402
 
 def run(args: list[str], log: Path) -> None:
     with open(log, "a") as f:
-        code = subprocess.call([sys.executable, "-m", "jaxadapt.cli", *args], cwd=REPO, stdout=f, stderr=subprocess.STDOUT)
+        code = subprocess.call(
+            [sys.executable, "-m", "jaxadapt.cli", *args], cwd=REPO, stdout=f, stderr=subprocess.STDOUT
+        )
     if code != 0:
         sys.exit(f"tune_compare: `jaxadapt {' '.join(args)}` exited {code}; see {log}")
 
 
-def variant(raw: dict, base_dir: Path, method: str, seed: int, budget: str, seconds: float | None,
-            search_batch: int | None) -> dict:  # fmt: skip
+def variant(
+    raw: dict, base_dir: Path, method: str, seed: int, budget: str, seconds: float | None, search_batch: int | None
+) -> dict:
     cfg = copy.deepcopy(raw)
     cfg["problem"]["base"] = str((base_dir / cfg["problem"]["base"]).resolve())
     cfg["batch"]["seed"] = seed
@@ -104,11 +107,23 @@ def main(argv=None) -> int:
     p.add_argument("--budget", choices=("seconds", "rollouts"), default="seconds")
     p.add_argument("--search-batch", type=int, default=64, help="[search] batch_size of the baselines")
     p.add_argument("--generalise", type=int, default=0, help="n per controller of a perturb30 sweep on each tuned file")
-    p.add_argument("--failure-map", type=int, default=0, help="n of a sweep of the tune distribution on each tuned file")
-    p.add_argument("--design", action="append", default=[], metavar="NAME=SCENARIO.toml",
-                   help="a hand-picked design evaluated in the sweeps beside the defaults")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override a value of the tune file (TOML syntax), e.g. --set batch.size=128")
+    p.add_argument(
+        "--failure-map", type=int, default=0, help="n of a sweep of the tune distribution on each tuned file"
+    )
+    p.add_argument(
+        "--design",
+        action="append",
+        default=[],
+        metavar="NAME=SCENARIO.toml",
+        help="a hand-picked design evaluated in the sweeps beside the defaults",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="override a value of the tune file (TOML syntax), e.g. --set batch.size=128",
+    )
     a = p.parse_args(argv)
     src = Path(a.file).resolve()
     raw = tomllib.loads(src.read_text())
@@ -135,13 +150,25 @@ def main(argv=None) -> int:
                 print(f"tune_compare: {method} seed {seed} ...", flush=True)
                 run(["tune", str(path), "--out", str(folder), *resume], log)
             report = json.loads((folder / "validation.json").read_text())
-            row = {"method": method, "seed": seed, "budget": report["budget"], "rows": report["rows"],
-                   "fig5": fig5_price(folder / "tuned.toml", folder, log)}  # fmt: skip
+            row = {
+                "method": method,
+                "seed": seed,
+                "budget": report["budget"],
+                "rows": report["rows"],
+                "fig5": fig5_price(folder / "tuned.toml", folder, log),
+            }
             sweeps(row, folder / "tuned.toml", folder, raw, a, log)
             rows.append(row)
     base = (src.parent / raw["problem"]["base"]).resolve()
-    result = {"file": str(src), "overrides": a.set, "budget": a.budget, "search_batch": a.search_batch, "runs": rows,
-              "default_fig5": fig5_price(base, out, out / "defaults.log"), "designs": []}  # fmt: skip
+    result = {
+        "file": str(src),
+        "overrides": a.set,
+        "budget": a.budget,
+        "search_batch": a.search_batch,
+        "runs": rows,
+        "default_fig5": fig5_price(base, out, out / "defaults.log"),
+        "designs": [],
+    }
     for name, scenario in [("defaults", base)] + [tuple(d.split("=", 1)) for d in a.design]:
         folder = out / f"design-{name}"
         folder.mkdir(exist_ok=True)
@@ -169,8 +196,12 @@ def _sweep(raw: dict, scenario: Path, folder: Path, name: str, n: int, log: Path
         resume = ["--resume"] if sweep_out.exists() else []
         run(["sweep", str(path), "--out", str(sweep_out), *resume], log)
     g = json.loads((sweep_out / "summary.json").read_text())["groups"][0]
-    summary = {"n": g["n"], "success_rate": g["success_rate"], "success_wilson95": g["success_wilson95"],
-               "fallen": g["status"].get("diverged", 0) / g["n"]}  # fmt: skip
+    summary = {
+        "n": g["n"],
+        "success_rate": g["success_rate"],
+        "success_wilson95": g["success_wilson95"],
+        "fallen": g["status"].get("diverged", 0) / g["n"],
+    }
     return summary, sweep_out
 
 
@@ -195,10 +226,17 @@ def failure_map(scenario: Path, folder: Path, tune_raw: dict, n: int, log: Path)
     b, v = tune_raw["batch"], tune_raw.get("validate", {})
     raw = {
         "sweep": {"seed": 4242, "title": "tune distribution"},
-        "sample": {"q0": "uniform", "q0_low": b["q0_low"], "q0_high": b["q0_high"], "percent": 100 * b["perturb"],
-                   "spread_B_hat": b["spread_B_hat"], "spread_G_hat": b["spread_G_hat"], "spread_K": b["spread_K"]},
+        "sample": {
+            "q0": "uniform",
+            "q0_low": b["q0_low"],
+            "q0_high": b["q0_high"],
+            "percent": 100 * b["perturb"],
+            "spread_B_hat": b["spread_B_hat"],
+            "spread_G_hat": b["spread_G_hat"],
+            "spread_K": b["spread_K"],
+        },
         "scenario": {"simulation": {"t1": v.get("t1", 20.0)}},
-    }  # fmt: skip
+    }
     summary, sweep_out = _sweep(raw, scenario, folder, "tune_distribution", n, log)
     rows = read_table(sweep_out / "rollouts.csv")
     ok = rows["settled"]  # settled implies status ok (jaxadapt.metrics)
@@ -209,8 +247,11 @@ def failure_map(scenario: Path, folder: Path, tune_raw: dict, n: int, log: Path)
             continue
         edges = np.quantile(x, [0, 1 / 3, 2 / 3, 1])
         third = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, 2)
-        bins[key] = {"edges": edges.tolist(), "settled": [float(ok[third == k].mean()) for k in range(3)],
-                     "fallen": [float((rows["status"][third == k] == "diverged").mean()) for k in range(3)]}  # fmt: skip
+        bins[key] = {
+            "edges": edges.tolist(),
+            "settled": [float(ok[third == k].mean()) for k in range(3)],
+            "fallen": [float((rows["status"][third == k] == "diverged").mean()) for k in range(3)],
+        }
     summary["thirds"] = bins
     return summary
 
@@ -249,15 +290,22 @@ def markdown(result: dict) -> str:
     for switch, v in defaults.items():
         lo, hi = v["success_95"]
         f5 = result.get("default_fig5", {})
-        lines.append(f"| defaults ({switch}) | - | - | - | {_pct(v['success_rate'])} [{_pct(lo)}, {_pct(hi)}] "
-                     f"| {_pct(v['fallen_rate'])} | {v['J_cvar_0.8']:.3g} | {_fmt(f5.get('settling_time'))} "
-                     f"| {_fmt(f5.get('peak_abs_u'))} |")  # fmt: skip
+        lines.append(
+            f"| defaults ({switch}) | - | - | - | {_pct(v['success_rate'])} [{_pct(lo)}, {_pct(hi)}] "
+            f"| {_pct(v['fallen_rate'])} | {v['J_cvar_0.8']:.3g} | {_fmt(f5.get('settling_time'))} "
+            f"| {_fmt(f5.get('peak_abs_u'))} |"
+        )
     every = result["runs"] + result.get("designs", [])
     if any("generalise" in r or "failure_map" in r for r in every):
-        lines += ["", "`jaxadapt sweep` on each design: the tune distribution over the validation horizon (a fresh "
-                  "seed), and perturb30 (q(0) in [-pi/3, pi/3]^2, nominal initial estimates), never trained on:", "",
-                  "| design | seed | tune distribution: n | settled [95 %] | fallen | perturb30: n | settled [95 %] "
-                  "| fallen |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        lines += [
+            "",
+            "`jaxadapt sweep` on each design: the tune distribution over the validation horizon (a fresh "
+            "seed), and perturb30 (q(0) in [-pi/3, pi/3]^2, nominal initial estimates), never trained on:",
+            "",
+            "| design | seed | tune distribution: n | settled [95 %] | fallen | perturb30: n | settled [95 %] "
+            "| fallen |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for r in every:
             cells = []
             for key in ("failure_map", "generalise"):
@@ -270,9 +318,14 @@ def markdown(result: dict) -> str:
             lines.append(f"| {r['method']} | {r['seed']} | " + " | ".join(cells) + " |")
     maps = [r for r in every if "failure_map" in r]
     if maps:
-        lines += ["", "Where the failures sit (tune distribution): settled % in the low / middle / high third of "
-                  "each sampled column (dB_hat0, dG_hat0: the initial estimates' relative error):", "",
-                  "| design | seed | " + " | ".join(MAP_COLUMNS) + " |", "|---|---|" + "---|" * len(MAP_COLUMNS)]  # fmt: skip
+        lines += [
+            "",
+            "Where the failures sit (tune distribution): settled % in the low / middle / high third of "
+            "each sampled column (dB_hat0, dG_hat0: the initial estimates' relative error):",
+            "",
+            "| design | seed | " + " | ".join(MAP_COLUMNS) + " |",
+            "|---|---|" + "---|" * len(MAP_COLUMNS),
+        ]
         for r in maps:
             t = r["failure_map"]["thirds"]
             cells = [" / ".join(f"{100 * x:.0f}" for x in t[k]["settled"]) if k in t else "-" for k in MAP_COLUMNS]

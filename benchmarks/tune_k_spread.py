@@ -25,15 +25,38 @@ def main(tune="sweeps/tune.toml", tuned="/work/runs/tune/tuned.toml", size=256):
     print("| spread_K | spread_B_hat, G_hat | constants | settled | 95 % interval | fallen |")
     print("|---|---|---|---|---|---|")
     for spread_K, spread_BG in ((0.1, 0.2), (0.2, 0.2), (0.2, 0.0)):
-        sampler = Sampler(q0_low=jnp.asarray(b["q0_low"]), q0_high=jnp.asarray(b["q0_high"]), perturb=b["perturb"],
-                          spread_B_hat=spread_BG, spread_G_hat=spread_BG, spread_K=spread_K)
+        sampler = Sampler(
+            q0_low=jnp.asarray(b["q0_low"]),
+            q0_high=jnp.asarray(b["q0_high"]),
+            perturb=b["perturb"],
+            spread_B_hat=spread_BG,
+            spread_G_hat=spread_BG,
+            spread_K=spread_K,
+        )
         for name, sc in (("default", p.base), ("tuned", tuned)):
             integ = Integrator(rtol=v["rtol"], atol=v["atol"], max_steps=v["max_steps"])
-            r = summarise(rollouts(sc, "continuous", "reduced", sampler, v["seed"], size, v["t1"],
-                                   p.config["objective"]["save_dt"], integ, p.objective, min(size, v["chunk"])), 0.8)
+            r = summarise(
+                rollouts(
+                    sc,
+                    "continuous",
+                    "reduced",
+                    sampler,
+                    v["seed"],
+                    size,
+                    v["t1"],
+                    p.config["objective"]["save_dt"],
+                    integ,
+                    p.objective,
+                    min(size, v["chunk"]),
+                ),
+                0.8,
+            )
             lo, hi = r["success_95"]
-            print(f"| {spread_K:g} | {spread_BG:g} | {name} | {r['settled']}/{r['n']} ({100 * r['success_rate']:.1f} %) "
-                  f"| [{100 * lo:.1f}, {100 * hi:.1f}] % | {100 * r['fallen_rate']:.1f} % |", flush=True)
+            print(
+                f"| {spread_K:g} | {spread_BG:g} | {name} | {r['settled']}/{r['n']} ({100 * r['success_rate']:.1f} %) "
+                f"| [{100 * lo:.1f}, {100 * hi:.1f}] % | {100 * r['fallen_rate']:.1f} % |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

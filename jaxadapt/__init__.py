@@ -1,18 +1,24 @@
 """jaxadapt: multivariable adaptive output-feedback regulation with an adaptive observer,
 as a differentiable JAX simulator (method.md restates the paper's equations)."""
 
+from .assemble import Design as Design
+from .assemble import Initial as Initial
+from .assemble import initial_state as initial_state
+from .assemble import make_loop as make_loop
+from .assemble import perturb_estimates as perturb_estimates
 from .closed_loop import ClosedLoop as ClosedLoop
 from .closed_loop import ClosedLoopState as ClosedLoopState
 from .closed_loop import Multisine as Multisine
 from .design import arm_reference_model as arm_reference_model
-from .design import plant_truth as plant_truth
 from .design import certificate_margin as certificate_margin
 from .design import matching_gain as matching_gain
 from .design import nominal_initialisation as nominal_initialisation
 from .design import place_observer_poles as place_observer_poles
+from .design import plant_truth as plant_truth
 from .design import solve_lyapunov as solve_lyapunov
 from .design import spr_pair as spr_pair
 from .design import to_observer_form as to_observer_form
+from .errors import ConfigError as ConfigError
 from .filters import FilterBank as FilterBank
 from .filters import faddeev_leverrier as faddeev_leverrier
 from .metrics import summarise as summarise
@@ -27,11 +33,6 @@ from .scenario import Scenario as Scenario
 from .scenario import ScenarioError as ScenarioError
 from .scenario import from_dict as from_dict
 from .scenario import load as load
-from .setup import Design as Design
-from .setup import Initial as Initial
-from .setup import initial_state as initial_state
-from .setup import make_loop as make_loop
-from .setup import perturb_estimates as perturb_estimates
 from .simulate import Integrator as Integrator
 from .simulate import Rollout as Rollout
 from .simulate import Status as Status

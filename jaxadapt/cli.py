@@ -33,8 +33,10 @@ def _simulate(args):
     result = run(scenario)
     save_npz(args.out, result, {"A_m": scenario.design.A_m, "G0": scenario.design.G0})
     s = result.summary
-    print(f"status {s['status']}; final max|y| {s['final_max_abs_y']:.3g}; settling time {s['settling_time']:.3g} s; "
-          f"peak |u| {s['peak_abs_u']:.3g}; wrote {args.out}")
+    print(
+        f"status {s['status']}; final max|y| {s['final_max_abs_y']:.3g}; settling time {s['settling_time']:.3g} s; "
+        f"peak |u| {s['peak_abs_u']:.3g}; wrote {args.out}"
+    )
     if args.plots:
         from pathlib import Path
 
@@ -52,7 +54,10 @@ def _reproduce(args):
     check_dir(args.out, "--out", files=output_files())
     summary = reproduce(args.out, progress=lambda msg: print(msg, flush=True))
     failed = [k for k, v in summary.items() if not v["settled"]]
-    print(f"wrote figures and summary.json to {args.out}" + (f"; NOT settled: {failed}" if failed else "; every scenario settled"))
+    print(
+        f"wrote figures and summary.json to {args.out}"
+        + (f"; NOT settled: {failed}" if failed else "; every scenario settled")
+    )
     return 0 if not failed else 3
 
 
@@ -60,14 +65,26 @@ def _common(top: bool) -> argparse.ArgumentParser:
     """Options accepted before or after the command (a subcommand's default must
     not overwrite the value given before it, hence SUPPRESS there)."""
     p = argparse.ArgumentParser(add_help=False)
-    p.add_argument("--debug", action="store_true", default=False if top else argparse.SUPPRESS,
-                   help="show the traceback of an unexpected error")
-    p.add_argument("--memory-limit", type=float, metavar="GB", default=None if top else argparse.SUPPRESS,
-                   help="memory a run may plan to use (default: half this machine's memory; "
-                   "also JAXADAPT_MEMORY_LIMIT_GB)")
-    p.add_argument("--no-cache", action="store_true", default=False if top else argparse.SUPPRESS,
-                   help="do not use the persistent compilation cache (default: on, in $JAXADAPT_CACHE_DIR or "
-                   "~/.cache/jaxadapt/jax; also JAXADAPT_CACHE=0)")
+    p.add_argument(
+        "--debug",
+        action="store_true",
+        default=False if top else argparse.SUPPRESS,
+        help="show the traceback of an unexpected error",
+    )
+    p.add_argument(
+        "--memory-limit",
+        type=float,
+        metavar="GB",
+        default=None if top else argparse.SUPPRESS,
+        help="memory a run may plan to use (default: half this machine's memory; also JAXADAPT_MEMORY_LIMIT_GB)",
+    )
+    p.add_argument(
+        "--no-cache",
+        action="store_true",
+        default=False if top else argparse.SUPPRESS,
+        help="do not use the persistent compilation cache (default: on, in $JAXADAPT_CACHE_DIR or "
+        "~/.cache/jaxadapt/jax; also JAXADAPT_CACHE=0)",
+    )
     return p
 
 
@@ -88,8 +105,11 @@ def _host_devices(args) -> str | None:
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="jaxadapt", description="Adaptive observer-based output-feedback regulation, "
-                                     "in JAX.", parents=[_common(True)])
+    parser = argparse.ArgumentParser(
+        prog="jaxadapt",
+        description="Adaptive observer-based output-feedback regulation, in JAX.",
+        parents=[_common(True)],
+    )
     parser.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
     sub = parser.add_subparsers(dest="command", required=True)
     common = [_common(False)]
@@ -101,17 +121,28 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("reproduce", help="the paper's Section 4: figures and summary.json", parents=common)
     p.add_argument("--out", default="reproduce", help="output folder (default: ./reproduce)")
     p.set_defaults(func=_reproduce)
-    for name, module, helptext in (("sweep", "sweep.cli", "batch Monte-Carlo sweep"), ("tune", "tune.cli", "gradient-based tuning")):
+    for name, module, helptext in (
+        ("sweep", "sweep.cli", "batch Monte-Carlo sweep"),
+        ("tune", "tune.cli", "gradient-based tuning"),
+    ):
         p = sub.add_parser(name, help=helptext, parents=common)
         p.add_argument("file")
         p.add_argument("--out", required=True)
         p.add_argument("--resume", action="store_true")
         if name == "sweep":
-            p.add_argument("--devices", type=int, default=None,
-                           help="devices to shard over (default: all; on the CPU one per core)")
-            p.add_argument("--engine", choices=("unrolled", "diffrax"), default=None,
-                           help="the batch engine (default: the file's [sweep] engine, else \"unrolled\"); "
-                           "\"diffrax\" is the jax.vmap(simulate) reference path")
+            p.add_argument(
+                "--devices",
+                type=int,
+                default=None,
+                help="devices to shard over (default: all; on the CPU one per core)",
+            )
+            p.add_argument(
+                "--engine",
+                choices=("unrolled", "diffrax"),
+                default=None,
+                help='the batch engine (default: the file\'s [sweep] engine, else "unrolled"); '
+                '"diffrax" is the jax.vmap(simulate) reference path',
+            )
         p.set_defaults(func=lambda a, module=module: __import__(f"jaxadapt.{module}", fromlist=["main"]).main(a))
     return parser
 
@@ -146,8 +177,10 @@ def _main(argv) -> int:
     args = _parser().parse_args(argv)
     if args.memory_limit is not None:
         if not (0 < args.memory_limit < float("inf")):
-            print(f"jaxadapt: error: --memory-limit: must be a positive number of GB, got {args.memory_limit}",
-                  file=sys.stderr)
+            print(
+                f"jaxadapt: error: --memory-limit: must be a positive number of GB, got {args.memory_limit}",
+                file=sys.stderr,
+            )
             return 2
         os.environ["JAXADAPT_MEMORY_LIMIT_GB"] = repr(args.memory_limit)
     message = _host_devices(args)

@@ -89,8 +89,9 @@ class Joint(AbstractReducer):
         return JointAccumulator(parts[0].count, parts)
 
     def finish(self, loop, ts, acc, final, status, t_final, num_steps, truth=None) -> tuple:
-        return tuple(r.finish(loop, ts, a, final, status, t_final, num_steps, truth)
-                     for r, a in zip(self.reducers, acc.parts))  # fmt: skip
+        return tuple(
+            r.finish(loop, ts, a, final, status, t_final, num_steps, truth) for r, a in zip(self.reducers, acc.parts)
+        )
 
 
 class BatchRollout(eqx.Module):
@@ -116,7 +117,9 @@ def _combine(y, h, coeffs, ks):
     terms = [(float(a), k) for a, k in zip(coeffs, ks) if float(a) != 0.0]
     if not terms:
         return y
-    return jax.tree_util.tree_map(lambda y_, *k_: y_ + h * sum(a * kk for (a, _), kk in zip(terms, k_)), y, *[k for _, k in terms])
+    return jax.tree_util.tree_map(
+        lambda y_, *k_: y_ + h * sum(a * kk for (a, _), kk in zip(terms, k_)), y, *[k for _, k in terms]
+    )
 
 
 def _rk_step(f, tableau, t, h, y, k1):
@@ -285,8 +288,11 @@ def simulate_batch(
         else:
             nan = jnp.any(jnp.stack([jnp.any(jnp.isnan(x)) for x in jax.tree_util.tree_leaves(y1)]))
             y1c = jax.tree_util.tree_map(lambda a, b: jnp.where(nan, a, b), y, y1)
-            scaled = _rms(jax.tree_util.tree_map(
-                lambda e, a, b: e / (atol + jnp.maximum(jnp.abs(a), jnp.abs(b)) * rtol), err, y, y1c))
+            scaled = _rms(
+                jax.tree_util.tree_map(
+                    lambda e, a, b: e / (atol + jnp.maximum(jnp.abs(a), jnp.abs(b)) * rtol), err, y, y1c
+                )
+            )
             keep = (scaled < 1) & running
             factor = jnp.clip(0.9 * (1 / scaled) ** (1 / order), jnp.where(keep, 1.0, 0.2), jnp.where(keep, 10.0, 0.9))
             dt_next = jnp.minimum(h * factor, h_cap)
@@ -310,7 +316,8 @@ def simulate_batch(
 
         parts = lax.map(first_slice, jnp.arange(n // L))
         k1_all, h0_all, fallen_all, acc_all = jax.tree_util.tree_map(
-            lambda x: jnp.moveaxis(x, 0, -2).reshape(*x.shape[1:-1], n), parts)
+            lambda x: jnp.moveaxis(x, 0, -2).reshape(*x.shape[1:-1], n), parts
+        )
     else:
         k1_all, h0_all, fallen_all, acc_all = first_bl(split.shared, split.per, y_all)
     status_all = jnp.where(fallen_all, DIVERGED, -1).astype(jnp.int32)
@@ -331,8 +338,20 @@ def simulate_batch(
     lane_per, lane_y, lane_k1, lane_tnext, lane_status, lane_acc = take(lanes_idx)
     lane_status = jnp.where(active, lane_status, OK)
     outputs = (y_all, jnp.zeros((n,), dtype), jnp.zeros((n,), jnp.int32), jnp.zeros((n,), jnp.int32), acc_all)
-    carry = (jnp.asarray(0), jnp.where(active, lanes_idx, -1), jnp.full((L,), t0, dtype), lane_tnext, lane_y, lane_k1,
-             lane_per, lane_status, jnp.zeros((L,), jnp.int32), lane_acc, jnp.minimum(L, count).astype(jnp.int32), outputs)  # fmt: skip
+    carry = (
+        jnp.asarray(0),
+        jnp.where(active, lanes_idx, -1),
+        jnp.full((L,), t0, dtype),
+        lane_tnext,
+        lane_y,
+        lane_k1,
+        lane_per,
+        lane_status,
+        jnp.zeros((L,), jnp.int32),
+        lane_acc,
+        jnp.minimum(L, count).astype(jnp.int32),
+        outputs,
+    )
 
     def body(c):
         it, idx, tprev, tnext, y, k1, per_, status, steps, acc, next_src, outputs = c
@@ -350,7 +369,9 @@ def simulate_batch(
         else:
             new_tprev = jnp.minimum(jnp.where(keep, tnext, tprev), t1)
             new_tnext = new_tprev + dt_next
-            new_tnext = jnp.where(new_tnext > t1_floor, jnp.where(keep, t1, new_tprev + 0.5 * (t1 - new_tprev)), new_tnext)
+            new_tnext = jnp.where(
+                new_tnext > t1_floor, jnp.where(keep, t1, new_tprev + 0.5 * (t1 - new_tprev)), new_tnext
+            )
         tprev = jnp.where(running, new_tprev, tprev)
         tnext = jnp.where(running, new_tnext, tnext)
         status = jnp.where(stop, DIVERGED, jnp.where(running & (tprev >= t1), OK, status))
@@ -364,10 +385,19 @@ def simulate_batch(
             fresh = done & (new < count)
             src_per, src_y, src_k1, src_tnext, src_status, src_acc = take(jnp.where(fresh, new, 0))
             pick = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(fresh, u, v), a, b)  # noqa: E731
-            return (jnp.where(done, jnp.where(fresh, new, -1), idx), jnp.where(fresh, t0, tprev),
-                    jnp.where(fresh, src_tnext, tnext), pick(src_y, y), pick(src_k1, k1), pick(src_per, per_),
-                    jnp.where(fresh, src_status, status), jnp.where(fresh, 0, steps), pick(src_acc, acc),
-                    next_src + jnp.sum(fresh, dtype=jnp.int32), outputs)  # fmt: skip
+            return (
+                jnp.where(done, jnp.where(fresh, new, -1), idx),
+                jnp.where(fresh, t0, tprev),
+                jnp.where(fresh, src_tnext, tnext),
+                pick(src_y, y),
+                pick(src_k1, k1),
+                pick(src_per, per_),
+                jnp.where(fresh, src_status, status),
+                jnp.where(fresh, 0, steps),
+                pick(src_acc, acc),
+                next_src + jnp.sum(fresh, dtype=jnp.int32),
+                outputs,
+            )
 
         args = (idx, tprev, tnext, y, k1, per_, status, steps, acc, next_src, outputs)
         # refill every REFILL-th iteration: a finished lane idles a few attempts at most

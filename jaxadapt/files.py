@@ -1,7 +1,7 @@
 """Output files: atomic writes, npz files at exactly the path named, and checks of
 output paths before any work starts.
 
-`check_file` and `check_dir` raise `OutputError` (a `ScenarioError`, so the
+`check_file` and `check_dir` raise `OutputError` (a `ConfigError`, so the
 command line reports it as `jaxadapt: error: ...` with exit 2) naming the
 option, e.g. `--out: /tmp/x is a directory, not a file`.
 """
@@ -15,11 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .scenario import ScenarioError
-
-
-class OutputError(ScenarioError):
-    """An output path cannot be written; the message names the option."""
+from .errors import OutputError
 
 
 def _tmp_prefix(path: Path) -> str:

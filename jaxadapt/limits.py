@@ -77,7 +77,6 @@ def save_count(t1: float, save_dt: float, where: str) -> int:
     count = t1 / save_dt
     if not count < 1e15:  # beyond this, floats no longer resolve save_dt within t1
         raise ScenarioError(
-            f"{where}: t1 / save_dt = {count:.3g} save times is not a usable grid "
-            f"(t1 = {t1!r}, save_dt = {save_dt!r})"
+            f"{where}: t1 / save_dt = {count:.3g} save times is not a usable grid (t1 = {t1!r}, save_dt = {save_dt!r})"
         )
     return int(count) + 2

@@ -18,10 +18,10 @@ import jax
 import jax.numpy as jnp
 
 from ._types import Array, Bool, Float, Int, Scalar
+from .assemble import Design
 from .closed_loop import ClosedLoop, ClosedLoopState
 from .design import Certificate, solve_lyapunov
 from .engine import AbstractReducer
-from .setup import Design
 from .simulate import OK, Rollout
 
 #: the settling tolerance on max_i |y_i| (rad for the arm)
@@ -58,8 +58,9 @@ class Signals(eqx.Module):
         out = self.loop.outputs(state, t)
         Yi = self.loop.regulator.filters.matrices(state.Y)
         margin = self.certificate(self.loop.observer.C, Yi, state.B_hat, state.K)
-        return Trace(out["y"], out["u"], out["e1"], jnp.sqrt(jnp.sum(state.K**2)), margin,
-                     state.B_hat, state.G_hat, state.K)  # fmt: skip
+        return Trace(
+            out["y"], out["u"], out["e1"], jnp.sqrt(jnp.sum(state.K**2)), margin, state.B_hat, state.G_hat, state.K
+        )
 
 
 def trace_fn(loop: ClosedLoop, design: Design) -> Signals:
@@ -112,8 +113,19 @@ def empty(trace: Trace) -> Accumulator:
     """The accumulator before any saved time (shapes and dtype from `trace`)."""
     zero = jnp.zeros_like(trace.K_norm)
     i = jnp.asarray(0, jnp.int32)
-    return Accumulator(i, i - 1, zero, zero, zero, zero, zero, zero, zero, zero + jnp.inf,
-                       (jnp.zeros_like(trace.B_hat), jnp.zeros_like(trace.G_hat), jnp.zeros_like(trace.K)))  # fmt: skip
+    return Accumulator(
+        i,
+        i - 1,
+        zero,
+        zero,
+        zero,
+        zero,
+        zero,
+        zero,
+        zero,
+        zero + jnp.inf,
+        (jnp.zeros_like(trace.B_hat), jnp.zeros_like(trace.G_hat), jnp.zeros_like(trace.K)),
+    )
 
 
 def accumulate(acc: Accumulator, t: Scalar, trace: Trace, snapshot_at: Int[Array, ""]) -> Accumulator:
@@ -133,8 +145,9 @@ def accumulate(acc: Accumulator, t: Scalar, trace: Trace, snapshot_at: Int[Array
         peak_abs_u=jnp.maximum(acc.peak_abs_u, jnp.max(jnp.abs(trace.u))),
         max_norm_K=jnp.maximum(acc.max_norm_K, trace.K_norm),
         min_margin=jnp.minimum(acc.min_margin, trace.margin),
-        snapshot=jax.tree_util.tree_map(lambda new, old: jnp.where(snap, new, old),
-                                        (trace.B_hat, trace.G_hat, trace.K), acc.snapshot),  # fmt: skip
+        snapshot=jax.tree_util.tree_map(
+            lambda new, old: jnp.where(snap, new, old), (trace.B_hat, trace.G_hat, trace.K), acc.snapshot
+        ),
     )
 
 

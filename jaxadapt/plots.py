@@ -96,13 +96,25 @@ def parameters_gains(result, scenario, title, path):
             i, k = np.unravel_index(j, shape)
             label = f"[{i + 1},{k + 1}]  {_num(x[0, j])} → {_num(x[-1, j])}"
             for ax in row:
-                ax.plot(t, x[:, j] - x[0, j], lw=1, color=f"C{c % 10}", ls="-" if c < 10 else "--",
-                        label=label if ax is row[-1] else None)
+                ax.plot(
+                    t,
+                    x[:, j] - x[0, j],
+                    lw=1,
+                    color=f"C{c % 10}",
+                    ls="-" if c < 10 else "--",
+                    label=label if ax is row[-1] else None,
+                )
         for ax in row:
             ax.axhline(0, color="k", lw=0.5)
         row[0].set_ylabel(f"{names[name]}(t) - {names[name]}(0)")
-        row[-1].legend(title=f"{names[name]} entry  (0) → (end)", fontsize=7, title_fontsize=7,
-                       loc="center left", bbox_to_anchor=(1.01, 0.5), ncol=1 if len(nz) <= 8 else 2)
+        row[-1].legend(
+            title=f"{names[name]} entry  (0) → (end)",
+            fontsize=7,
+            title_fontsize=7,
+            loc="center left",
+            bbox_to_anchor=(1.01, 0.5),
+            ncol=1 if len(nz) <= 8 else 2,
+        )
     fig.suptitle(f"Estimates and gains, change from the initial value: {title}")
     _save(fig, path)
 

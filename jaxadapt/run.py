@@ -5,12 +5,11 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from .assemble import initial_state, make_loop
 from .cache import cacheable_checks
-from .files import atomic_write as atomic_write
 from .files import write_npz
 from .metrics import summarise_trace, trace_fn
 from .scenario import Scenario
-from .setup import initial_state, make_loop
 from .simulate import Rollout, simulate, status_name
 
 

@@ -15,12 +15,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .assemble import Design, Initial, perturb_estimates
 from .design import matching_gain, place_observer_poles, plant_truth, spr_pair
+from .errors import ScenarioError, raises
 from .filters import REALISATIONS
 from .plants import PLANTS, TwoLinkArm
 from .plants.base import REQUIRED
 from .regulator import SWITCHES
-from .setup import Design, Initial, perturb_estimates
 from .simulate import SOLVERS, Integrator, save_times
 
 #: the paper's observer poles for n = 4; n states get -3, -4, ..., -(n + 2)
@@ -34,7 +35,7 @@ SEED_LIMIT = 2**32
 MAX_MAGNITUDE = 1e12
 MAX_STEPS_LIMIT = 2**31
 
-#: section -> key -> default (REQUIRED, None = derived, or a value)
+
 def _plant_keys() -> dict[str, Any]:
     """Every plant kind's [plant] keys with their defaults (each kind takes its own)."""
     keys: dict[str, Any] = {"kind": "two_link_arm"}
@@ -48,23 +49,39 @@ def _plant_keys() -> dict[str, Any]:
 SCHEMA: dict[str, dict[str, Any]] = {
     "plant": _plant_keys(),
     "observer": {
-        "A": None, "C": None, "G0": None, "poles": None, "gamma": 1.0,
-        "B_hat_init": None, "G_hat_init": None, "x_hat_init": None,
+        "A": None,
+        "C": None,
+        "G0": None,
+        "poles": None,
+        "gamma": 1.0,
+        "B_hat_init": None,
+        "G_hat_init": None,
+        "x_hat_init": None,
     },
     "controller": {
-        "A_m": None, "gamma": 1.0, "sigma0": 0.1, "K0": 300.0, "switch": "continuous",
-        "K_init": None, "Q": None, "mu": None,
+        "A_m": None,
+        "gamma": 1.0,
+        "sigma0": 0.1,
+        "K0": 300.0,
+        "switch": "continuous",
+        "K_init": None,
+        "Q": None,
+        "mu": None,
     },
     "simulation": {
-        "t1": 20.0, "save_dt": 0.01, "rtol": 1e-8, "atol": 1e-10, "solver": "tsit5",
-        "dt": None, "max_steps": 200_000, "y_max": None, "state_max": 1e6, "realisation": "full",
+        "t1": 20.0,
+        "save_dt": 0.01,
+        "rtol": 1e-8,
+        "atol": 1e-10,
+        "solver": "tsit5",
+        "dt": None,
+        "max_steps": 200_000,
+        "y_max": None,
+        "state_max": 1e6,
+        "realisation": "full",
     },
     "random_init": {"seed": 0, "spread_B_hat": 0.0, "spread_G_hat": 0.0, "spread_K": 0.0},
-}  # fmt: skip
-
-
-class ScenarioError(ValueError):
-    """A scenario (or sweep) file is invalid; the message names the field."""
+}
 
 
 def _field(section, key):
@@ -175,6 +192,7 @@ def read_toml(path, field: str | None = None) -> tuple[dict, str]:
         raise ScenarioError(msg) from None
 
 
+@raises(ScenarioError)
 def load(path) -> Scenario:
     """Read and validate a scenario file."""
     return from_dict(read_toml(path)[0])
@@ -192,6 +210,7 @@ def check_keys(raw: dict, schema: dict) -> None:
                 raise ScenarioError(f"{_field(section, key)}: unknown key (known: {', '.join(schema[section])})")
 
 
+@raises(ScenarioError)
 def from_dict(raw: dict) -> Scenario:
     """Validate a scenario given as nested dicts (the parsed TOML)."""
     check_keys(raw, SCHEMA)
@@ -205,7 +224,9 @@ def from_dict(raw: dict) -> Scenario:
     keys = {f.name: f for f in (*cls.parameters, *cls.initial)}
     for key in raw.get("plant", {}):
         if key != "kind" and key not in keys:
-            raise ScenarioError(f"{_field('plant', key)}: not a key of plant kind {kind!r} (its keys: {', '.join(keys)})")
+            raise ScenarioError(
+                f"{_field('plant', key)}: not a key of plant kind {kind!r} (its keys: {', '.join(keys)})"
+            )
     cfg["plant"]["kind"] = kind
     A_default, C_default = cls.default_observer()
     for key, default in (("A", A_default), ("C", C_default)):
@@ -229,8 +250,9 @@ def from_dict(raw: dict) -> Scenario:
 
     # ---- plant
     if cls.size is not None and (n, m) != cls.size:
-        raise ScenarioError(f"[observer] A, C: plant kind {kind!r} needs n = {cls.size[0]}, m = {cls.size[1]}, "
-                            f"got n = {n}, m = {m}")
+        raise ScenarioError(
+            f"[observer] A, C: plant kind {kind!r} needs n = {cls.size[0]}, m = {cls.size[1]}, got n = {n}, m = {m}"
+        )
     values = {}
     for f in keys.values():
         where = _field("plant", f.name)
@@ -287,8 +309,9 @@ def from_dict(raw: dict) -> Scenario:
         _choice(x_hat_init, _field("observer", "x_hat_init"), ("at_rest",))
         rest = None if nominal is None else plant.at_rest(jnp.asarray(plant_state))
         if rest is None:
-            raise ScenarioError(f"[observer] x_hat_init: 'at_rest' needs a plant with a nominal model and velocities, "
-                                f"not kind {kind!r}")
+            raise ScenarioError(
+                f"[observer] x_hat_init: 'at_rest' needs a plant with a nominal model and velocities, not kind {kind!r}"
+            )
         x_hat = np.asarray(nominal[2]) @ np.asarray(rest)
     elif x_hat_init is None:
         x_hat = np.zeros(n)
@@ -329,7 +352,9 @@ def from_dict(raw: dict) -> Scenario:
     if given("controller", "mu"):
         mu = number(get("controller", "mu"), _field("controller", "mu"), positive=True)
         if mu >= mu_sup:
-            raise ScenarioError(f"{_field('controller', 'mu')}: must be below lambda_min(P^-1/2 Q P^-1/2)/2 = {mu_sup:.6g}")
+            raise ScenarioError(
+                f"{_field('controller', 'mu')}: must be below lambda_min(P^-1/2 Q P^-1/2)/2 = {mu_sup:.6g}"
+            )
     else:
         mu = 0.9 * mu_sup
     cc["mu"] = mu
@@ -354,23 +379,41 @@ def from_dict(raw: dict) -> Scenario:
 
     # ---- random initial estimates
     rc = cfg["random_init"]
-    rc["seed"] = number(get("random_init", "seed"), _field("random_init", "seed"), nonnegative=True, integer=True,
-                        below=SEED_LIMIT)
+    rc["seed"] = number(
+        get("random_init", "seed"), _field("random_init", "seed"), nonnegative=True, integer=True, below=SEED_LIMIT
+    )
     for key in ("spread_B_hat", "spread_G_hat", "spread_K"):
         rc[key] = number(get("random_init", key), _field("random_init", key), nonnegative=True)
 
     design = Design(
-        A=jnp.asarray(A), C=jnp.asarray(C), G0=jnp.asarray(G0), gamma_theta=jnp.asarray(cfg["observer"]["gamma"]),
-        A_m=jnp.asarray(A_m), gamma_k=jnp.asarray(cc["gamma"]), sigma0=jnp.asarray(cc["sigma0"]),
-        K0=jnp.asarray(cc["K0"]), Q=jnp.asarray(Q), mu=jnp.asarray(mu), switch=cc["switch"],
+        A=jnp.asarray(A),
+        C=jnp.asarray(C),
+        G0=jnp.asarray(G0),
+        gamma_theta=jnp.asarray(cfg["observer"]["gamma"]),
+        A_m=jnp.asarray(A_m),
+        gamma_k=jnp.asarray(cc["gamma"]),
+        sigma0=jnp.asarray(cc["sigma0"]),
+        K0=jnp.asarray(cc["K0"]),
+        Q=jnp.asarray(Q),
+        mu=jnp.asarray(mu),
+        switch=cc["switch"],
         realisation=sc["realisation"],
     )
-    initial = Initial(*map(jnp.asarray, (plant_state, x_hat, cfg["observer"]["B_hat_init"], cfg["observer"]["G_hat_init"], K)))
+    initial = Initial(
+        *map(jnp.asarray, (plant_state, x_hat, cfg["observer"]["B_hat_init"], cfg["observer"]["G_hat_init"], K))
+    )
     if "random_init" in raw:
-        initial = perturb_estimates(jax.random.PRNGKey(rc["seed"]), initial, rc["spread_B_hat"], rc["spread_G_hat"], rc["spread_K"])
+        initial = perturb_estimates(
+            jax.random.PRNGKey(rc["seed"]), initial, rc["spread_B_hat"], rc["spread_G_hat"], rc["spread_K"]
+        )
     integrator = Integrator(
-        solver=sc["solver"], rtol=sc["rtol"], atol=sc["atol"], dt=sc["dt"], max_steps=sc["max_steps"],
-        y_max=sc["y_max"], state_max=sc["state_max"],
+        solver=sc["solver"],
+        rtol=sc["rtol"],
+        atol=sc["atol"],
+        dt=sc["dt"],
+        max_steps=sc["max_steps"],
+        y_max=sc["y_max"],
+        state_max=sc["state_max"],
     )
     warnings = k0_warnings(A, C, plant, A_m, cc["K0"], nominal if _same(plant, model) else None)
     return Scenario(cfg, plant, design, initial, integrator, save_times(sc["t1"], sc["save_dt"]), nominal, warnings)
@@ -408,8 +451,10 @@ def k0_warnings(A, C, plant, A_m, K0, truth=None) -> tuple[str, ...]:
     G, B = np.asarray(truth[0]), np.asarray(truth[1])
     if not (np.all(np.isfinite(G)) and np.all(np.isfinite(B))):
         names = ", ".join(f.name for f in plant.parameters if f.uncertain)
-        raise ScenarioError(f"[plant] {names}: the plant's linearisation is not finite "
-                            "(an arm's mass matrix is singular at the upright)")
+        raise ScenarioError(
+            f"[plant] {names}: the plant's linearisation is not finite "
+            "(an arm's mass matrix is singular at the upright)"
+        )
     target = np.asarray(A_m) - np.asarray(A) - G @ np.asarray(C)
     K = np.linalg.pinv(B) @ target  # design.matching_gain, in numpy
     if np.linalg.norm(B @ K - target) > 1e-8 * max(1.0, float(np.linalg.norm(A_m))):

@@ -204,9 +204,7 @@ def simulate(
     ts = jnp.asarray(ts)
     fixed = integrator.dt is not None
     controller = (
-        diffrax.ConstantStepSize()
-        if fixed
-        else diffrax.PIDController(rtol=integrator.rtol, atol=integrator.atol)
+        diffrax.ConstantStepSize() if fixed else diffrax.PIDController(rtol=integrator.rtol, atol=integrator.atol)
     )
     event = diffrax.Event(lambda t, y, args, **kw: diverged(loop, y, integrator))
     vector_field = loop.vector_field

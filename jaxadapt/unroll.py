@@ -51,14 +51,36 @@ ELEMENTWISE = frozenset(
 #: elementwise primitives folded with numpy when every operand is a known constant
 #: (exact IEEE operations, so folding gives the same bits as XLA would)
 _NUMPY_FOLD = {
-    "add": np.add, "add_any": np.add, "sub": np.subtract, "mul": np.multiply, "div": np.divide, "neg": np.negative,
-    "max": np.maximum, "min": np.minimum, "sqrt": np.sqrt, "abs": np.abs, "eq": np.equal,
-    "ne": np.not_equal, "ge": np.greater_equal, "gt": np.greater, "le": np.less_equal, "lt": np.less,
-    "and": np.logical_and, "or": np.logical_or, "not": np.logical_not,
-}  # fmt: skip
-_CALLS = {"jit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr", "checkpoint": "jaxpr",
-          "remat": "jaxpr", "custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr",
-          "custom_vmap_call": "call"}  # fmt: skip
+    "add": np.add,
+    "add_any": np.add,
+    "sub": np.subtract,
+    "mul": np.multiply,
+    "div": np.divide,
+    "neg": np.negative,
+    "max": np.maximum,
+    "min": np.minimum,
+    "sqrt": np.sqrt,
+    "abs": np.abs,
+    "eq": np.equal,
+    "ne": np.not_equal,
+    "ge": np.greater_equal,
+    "gt": np.greater,
+    "le": np.less_equal,
+    "lt": np.less,
+    "and": np.logical_and,
+    "or": np.logical_or,
+    "not": np.logical_not,
+}
+_CALLS = {
+    "jit": "jaxpr",
+    "closed_call": "call_jaxpr",
+    "core_call": "call_jaxpr",
+    "checkpoint": "jaxpr",
+    "remat": "jaxpr",
+    "custom_jvp_call": "call_jaxpr",
+    "custom_vjp_call": "call_jaxpr",
+    "custom_vmap_call": "call",
+}
 
 
 # ---------------------------------------------------------------- entries of object arrays
@@ -463,8 +485,10 @@ def batch_last_vjp(fn: Callable, in_batched, n: int) -> Callable:
 
             out, vjp = jax.vjp(g, *[x for x, df in zip(xs, diff) if df])
             it = iter(cts)
-            full = [next(it) if cf else np.zeros(jnp.shape(o), jax.dtypes.float0)
-                    for o, cf in zip(jax.tree_util.tree_leaves(out), ct_float)]  # fmt: skip
+            full = [
+                next(it) if cf else np.zeros(jnp.shape(o), jax.dtypes.float0)
+                for o, cf in zip(jax.tree_util.tree_leaves(out), ct_float)
+            ]
             return vjp(jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out), full))
 
         back = batch_last(pullback, (flags, True), n)

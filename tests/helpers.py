@@ -30,9 +30,18 @@ def random_linear_design(n, m, seed, switch="continuous", realisation="full", si
     G0 = np.asarray(place_observer_poles(A, C, -np.linspace(1.0, 3.0, n)))
     A_m = -np.eye(n) * 2.0 + 0.3 * rng.standard_normal((n, n))
     design = Design(
-        A=jnp.asarray(A), C=jnp.asarray(C), G0=jnp.asarray(G0), gamma_theta=jnp.asarray(0.7), A_m=jnp.asarray(A_m),
-        gamma_k=jnp.asarray(1.3), sigma0=jnp.asarray(sigma0), K0=jnp.asarray(K0), Q=jnp.eye(n), mu=jnp.asarray(0.1),
-        switch=switch, realisation=realisation,
+        A=jnp.asarray(A),
+        C=jnp.asarray(C),
+        G0=jnp.asarray(G0),
+        gamma_theta=jnp.asarray(0.7),
+        A_m=jnp.asarray(A_m),
+        gamma_k=jnp.asarray(1.3),
+        sigma0=jnp.asarray(sigma0),
+        K0=jnp.asarray(K0),
+        Q=jnp.eye(n),
+        mu=jnp.asarray(0.1),
+        switch=switch,
+        realisation=realisation,
     )
     G = 0.5 * rng.standard_normal((n, m))
     B = rng.standard_normal((n, m))
@@ -62,3 +71,42 @@ def random_state(loop: ClosedLoop, key, scale=0.5) -> ClosedLoopState:
 
 
 __all__ = ["paper_scenario", "random_linear_design", "dense_of", "random_state", "make_loop"]
+
+
+def tight_solve(f, y0, t1: float, saves: int, max_steps: int = 400_000):
+    """y(t) of y' = f(t, y) at `saves` even times in [0, t1], Dopri8 at rtol 1e-13 (the
+    physics and filter tests' reference accuracy)."""
+    import diffrax
+
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(lambda t, y, args: f(t, y)),
+        diffrax.Dopri8(),
+        0.0,
+        t1,
+        1e-3,
+        y0,
+        saveat=diffrax.SaveAt(ts=jnp.linspace(0, t1, saves)),
+        stepsize_controller=diffrax.PIDController(rtol=1e-13, atol=1e-13),
+        max_steps=max_steps,
+    )
+    return sol.ys
+
+
+def energy_drift(arm, x0, t1: float):
+    """max |E(t) - E(0)| / |E(0)| of an arm with no torque, and its states."""
+    ys = tight_solve(lambda t, x: arm.vector_field(x, jnp.zeros(arm.size[1])), x0, t1, 51)
+    E = jax.vmap(arm.energy)(ys)
+    return jnp.max(jnp.abs(E - E[0])) / jnp.abs(E[0]), ys
+
+
+def reduced_against_full(A_m, t1: float):
+    """X_j(t) of the reduced and the full filter banks of `A_m` driven by one signal."""
+    from jaxadapt import FilterBank
+
+    s = lambda t: jnp.stack([jnp.sin(1.3 * t), jnp.cos(0.4 * t) + t / 5, jnp.exp(-t)])  # noqa: E731
+    out = []
+    for realisation in ("reduced", "full"):
+        bank = FilterBank(jnp.asarray(A_m), realisation)
+        ys = tight_solve(lambda t, F: bank.derivative(F, s(t)), bank.init(3), t1, 9, max_steps=100_000)
+        out.append(jax.vmap(bank.matrices)(ys))
+    return out

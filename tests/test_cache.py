@@ -32,8 +32,15 @@ def test_cache_directory_and_switches(monkeypatch, tmp_path):
 
 def _solve(ts, a):
     return diffrax.diffeqsolve(
-        diffrax.ODETerm(lambda t, y, args: -a * y), diffrax.Tsit5(), ts[0], ts[-1], None, 1.0,
-        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-8), throw=False,
+        diffrax.ODETerm(lambda t, y, args: -a * y),
+        diffrax.Tsit5(),
+        ts[0],
+        ts[-1],
+        None,
+        1.0,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-8),
+        throw=False,
     ).ys
 
 

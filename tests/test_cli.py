@@ -13,11 +13,21 @@ def test_simulate_writes_run_file(tmp_path):
     scenario.write_text(
         '[plant]\nq0 = [0.5, -0.3]\n[observer]\nx_hat_init = "at_rest"\n[simulation]\nt1 = 3.0\nsave_dt = 0.05\n'
     )
-    assert main(["simulate", str(scenario), "--out", str(tmp_path / "run.npz"), "--plots", str(tmp_path / "plots")]) == 0
+    assert (
+        main(["simulate", str(scenario), "--out", str(tmp_path / "run.npz"), "--plots", str(tmp_path / "plots")]) == 0
+    )
     run = np.load(tmp_path / "run.npz")
     T = 61
-    shapes = {"t": (T,), "y": (T, 2), "u": (T, 2), "x_hat": (T, 4), "B_hat": (T, 4, 2), "G_hat": (T, 4, 2),
-              "K": (T, 2, 4), "plant_state": (T, 4)}
+    shapes = {
+        "t": (T,),
+        "y": (T, 2),
+        "u": (T, 2),
+        "x_hat": (T, 4),
+        "B_hat": (T, 4, 2),
+        "G_hat": (T, 4, 2),
+        "K": (T, 2, 4),
+        "plant_state": (T, 4),
+    }
     for key, shape in shapes.items():
         assert run[key].shape == shape, key
     assert str(run["status"]) == "ok"
@@ -46,5 +56,13 @@ def test_reproduce(tmp_path, capsys):
         assert s["final_abs_q"] < 0.01 and s["settling_time"] < s["horizon"]
         assert s["K_settled"] and s["B_hat_settled"] and s["G_hat_settled"], name
         assert s["warnings"] == [], name
-    for fig in ("fig3_parameters_gains", "fig4_angles", "fig5_angles", "fig6_angles", "fig7_torques", "fig8_angles", "fig9_torques"):
+    for fig in (
+        "fig3_parameters_gains",
+        "fig4_angles",
+        "fig5_angles",
+        "fig6_angles",
+        "fig7_torques",
+        "fig8_angles",
+        "fig9_torques",
+    ):
         assert (tmp_path / "out" / f"{fig}.png").stat().st_size > 1000

@@ -18,57 +18,131 @@ FIG5 = (ROOT / "jaxadapt" / "scenarios" / "fig5.toml").as_posix()
 
 TINY = "[plant]\nq0 = [0.5, -0.3]\n[simulation]\nt1 = 0.5\nsave_dt = 0.05\n"
 SWEEP = f'[sweep]\nbase = "{FIG5}"\nn = 2\nlanes = 2\n[sample]\npercent = 10\n[scenario.simulation]\nt1 = 0.5\n'
-TUNE = (f'[problem]\nbase = "{FIG5}"\n[batch]\nsize = 2\nseed = 5\n[objective]\nt1 = 0.5\n'
-        '[optimizer]\niterations = 1\n[validate]\nsize = 2\nchunk = 2\nseed = 6\n')
+TUNE = (
+    f'[problem]\nbase = "{FIG5}"\n[batch]\nsize = 2\nseed = 5\n[objective]\nt1 = 0.5\n'
+    "[optimizer]\niterations = 1\n[validate]\nsize = 2\nchunk = 2\nseed = 6\n"
+)
 FILES = {"s.toml": TINY, "sweep.toml": SWEEP, "tune.toml": TUNE}
 
 #: (case, extra files (a name ending in "/" is a folder), command, exit code, words in the message)
 CASES = [
     # ---- bad files (every kind of bad value: test_validation.py, test_fuzz.py)
-    ("a field out of range", {"bad.toml": "[controller]\nK0 = -1.0\n"}, "simulate bad.toml --out r.npz", 2,
-     ["[controller] K0", "must be positive"]),
+    (
+        "a field out of range",
+        {"bad.toml": "[controller]\nK0 = -1.0\n"},
+        "simulate bad.toml --out r.npz",
+        2,
+        ["[controller] K0", "must be positive"],
+    ),
     ("scenario missing", {}, "simulate missing.toml --out r.npz", 2, ["missing.toml", "no such file"]),
     ("scenario not TOML", {"bad.toml": "[controller\nK0 = 1"}, "simulate bad.toml --out r.npz", 2, ["not valid TOML"]),
     # ---- output paths, checked before any work (issue 9, 2)
-    ("--out names a directory", {"outdir/": None}, "simulate s.toml --out outdir", 2, ["--out", "outdir", "is a directory"]),
+    (
+        "--out names a directory",
+        {"outdir/": None},
+        "simulate s.toml --out outdir",
+        2,
+        ["--out", "outdir", "is a directory"],
+    ),
     ("--out inside a file", {"afile": "x"}, "simulate s.toml --out afile/run.npz", 2, ["--out", "afile", "is a file"]),
     ("--out not writable", {}, "simulate s.toml --out /sys/jaxadapt-test/run.npz", 2, ["--out", "cannot write"]),
     ("--plots names a file", {"p.png": "x"}, "simulate s.toml --out r.npz --plots p.png", 2, ["--plots", "is a file"]),
-    ("--plots holds a folder named like a plot", {"p/angles.png/": None}, "simulate s.toml --out r.npz --plots p", 2,
-     ["--plots", "angles.png", "is a directory"]),
+    (
+        "--plots holds a folder named like a plot",
+        {"p/angles.png/": None},
+        "simulate s.toml --out r.npz --plots p",
+        2,
+        ["--plots", "angles.png", "is a directory"],
+    ),
     ("reproduce --out is a file", {"afile": "x"}, "reproduce --out afile", 2, ["--out", "is a file"]),
-    ("reproduce: a figure's name is a folder", {"rep/fig4_angles.png/": None}, "reproduce --out rep", 2,
-     ["fig4_angles.png", "is a directory"]),
+    (
+        "reproduce: a figure's name is a folder",
+        {"rep/fig4_angles.png/": None},
+        "reproduce --out rep",
+        2,
+        ["fig4_angles.png", "is a directory"],
+    ),
     ("sweep --out is a file", {"afile": "x"}, "sweep sweep.toml --out afile", 2, ["--out", "is a file"]),
     ("sweep: chunks is a file", {"o/chunks": "x"}, "sweep sweep.toml --out o", 2, ["chunks", "is a file"]),
     ("tune --out is a file", {"afile": "x"}, "tune tune.toml --out afile", 2, ["--out", "is a file"]),
     # ---- other inputs (issue 9, 3)
     ("scenario is a directory", {"adir/": None}, "simulate adir --out r.npz", 2, ["adir", "is a directory"]),
     ("sweep file is a directory", {"adir/": None}, "sweep adir --out o", 2, ["adir", "is a directory"]),
-    ("save grid beyond the memory limit", {"big.toml": "[simulation]\nt1 = 1e6\n"}, "simulate big.toml --out r.npz", 2,
-     ["[simulation] t1, save_dt", "GB", "half this machine's memory", "--memory-limit"]),
-    ("t1 = 1e308, save_dt = 1e-300", {"inf.toml": "[simulation]\nt1 = 1e308\nsave_dt = 1e-300\n"},
-     "simulate inf.toml --out r.npz", 2, ["[simulation] t1", "absurdly large"]),
-    ("save grid overflows", {"inf.toml": "[simulation]\nt1 = 1e12\nsave_dt = 1e-12\n"}, "simulate inf.toml --out r.npz",
-     2, ["[simulation] t1, save_dt", "not a usable grid"]),
-    ("--memory-limit lowered", {}, "--memory-limit 1e-6 simulate s.toml --out r.npz", 2,
-     ["[simulation] t1, save_dt", "set by --memory-limit"]),
-    ("--memory-limit after the command", {}, "simulate s.toml --out r.npz --memory-limit 1e-6", 2, ["set by --memory-limit"]),
+    (
+        "save grid beyond the memory limit",
+        {"big.toml": "[simulation]\nt1 = 1e6\n"},
+        "simulate big.toml --out r.npz",
+        2,
+        ["[simulation] t1, save_dt", "GB", "half this machine's memory", "--memory-limit"],
+    ),
+    (
+        "t1 = 1e308, save_dt = 1e-300",
+        {"inf.toml": "[simulation]\nt1 = 1e308\nsave_dt = 1e-300\n"},
+        "simulate inf.toml --out r.npz",
+        2,
+        ["[simulation] t1", "absurdly large"],
+    ),
+    (
+        "save grid overflows",
+        {"inf.toml": "[simulation]\nt1 = 1e12\nsave_dt = 1e-12\n"},
+        "simulate inf.toml --out r.npz",
+        2,
+        ["[simulation] t1, save_dt", "not a usable grid"],
+    ),
+    (
+        "--memory-limit lowered",
+        {},
+        "--memory-limit 1e-6 simulate s.toml --out r.npz",
+        2,
+        ["[simulation] t1, save_dt", "set by --memory-limit"],
+    ),
+    (
+        "--memory-limit after the command",
+        {},
+        "simulate s.toml --out r.npz --memory-limit 1e-6",
+        2,
+        ["set by --memory-limit"],
+    ),
     ("--memory-limit negative", {}, "--memory-limit -1 simulate s.toml --out r.npz", 2, ["--memory-limit", "positive"]),
-    ("sweep trajectories beyond the memory limit", {"traj.toml": SWEEP.replace("lanes = 2", "lanes = 2\ntrajectories = 2\n"
-     "trajectory_dt = 1e-9")}, "sweep traj.toml --out o", 2, ["[sweep] trajectories, trajectory_dt", "GB"]),
-    ("sweep seed beyond 32 bits", {"seed.toml": SWEEP.replace("n = 2", "n = 2\nseed = 1e10")}, "sweep seed.toml --out o", 2,
-     ["[sweep] seed", "below"]),
-    ("tune batch beyond the memory limit", {"bigtune.toml": TUNE + "[integrator]\ndt = 1e-9\n"},
-     "tune bigtune.toml --out t", 2, ["[batch] size, [integrator]", "GB"]),
+    (
+        "sweep trajectories beyond the memory limit",
+        {"traj.toml": SWEEP.replace("lanes = 2", "lanes = 2\ntrajectories = 2\ntrajectory_dt = 1e-9")},
+        "sweep traj.toml --out o",
+        2,
+        ["[sweep] trajectories, trajectory_dt", "GB"],
+    ),
+    (
+        "sweep seed beyond 32 bits",
+        {"seed.toml": SWEEP.replace("n = 2", "n = 2\nseed = 1e10")},
+        "sweep seed.toml --out o",
+        2,
+        ["[sweep] seed", "below"],
+    ),
+    (
+        "tune batch beyond the memory limit",
+        {"bigtune.toml": TUNE + "[integrator]\ndt = 1e-9\n"},
+        "tune bigtune.toml --out t",
+        2,
+        ["[batch] size, [integrator]", "GB"],
+    ),
     ("--devices -1", {}, "sweep sweep.toml --out o --devices -1", 2, ["--devices", "positive integer", "-1"]),
     ("--devices 0", {}, "sweep sweep.toml --out o --devices 0", 2, ["--devices", "positive integer", "0"]),
     ("--devices above the cores", {}, "sweep sweep.toml --out o --devices 4096", 2, ["--devices", "4096", "more than"]),
     # ---- damaged or foreign outputs (issue 9, 4)
-    ("tune into a folder holding a checkpoint", {"t/checkpoint.npz": "x"}, "tune tune.toml --out t", 2,
-     ["checkpoint.npz", "--resume"]),
-    ("sweep resume with a damaged manifest", {"o/manifest.json": '{"format": 2, "se'}, "sweep sweep.toml --out o --resume",
-     2, ["manifest.json", "damaged"]),
+    (
+        "tune into a folder holding a checkpoint",
+        {"t/checkpoint.npz": "x"},
+        "tune tune.toml --out t",
+        2,
+        ["checkpoint.npz", "--resume"],
+    ),
+    (
+        "sweep resume with a damaged manifest",
+        {"o/manifest.json": '{"format": 2, "se'},
+        "sweep sweep.toml --out o --resume",
+        2,
+        ["manifest.json", "damaged"],
+    ),
 ]
 
 
@@ -115,8 +189,13 @@ def test_read_only_file_system(tmp_path, monkeypatch, capsys):
     try:
         _setup(tmp_path, {})
         monkeypatch.chdir(tmp_path)
-        for command in ("simulate s.toml --out ro/r.npz", "simulate s.toml --out r.npz --plots ro/plots",
-                        "reproduce --out ro/rep", "sweep sweep.toml --out ro/o", "tune tune.toml --out ro/t"):
+        for command in (
+            "simulate s.toml --out ro/r.npz",
+            "simulate s.toml --out r.npz --plots ro/plots",
+            "reproduce --out ro/rep",
+            "sweep sweep.toml --out ro/o",
+            "tune tune.toml --out ro/t",
+        ):
             assert cli.main(command.split()) == 2, command
             err = capsys.readouterr().err
             assert "read-only file system" in err and err.startswith("jaxadapt: error: --"), err
@@ -178,8 +257,10 @@ def test_unexpected_error_is_one_line_and_debug_shows_the_traceback(tmp_path, mo
 def test_no_traceback_in_a_real_process(tmp_path):
     """The same as `test_bad_input`, through the installed entry point's module."""
     _setup(tmp_path, {"adir/": None})
-    for args, words in ((["simulate", "adir", "--out", "r.npz"], "is a directory"),
-                        (["sweep", "sweep.toml", "--out", "o", "--devices", "-1"], "--devices")):
+    for args, words in (
+        (["simulate", "adir", "--out", "r.npz"], "is a directory"),
+        (["sweep", "sweep.toml", "--out", "o", "--devices", "-1"], "--devices"),
+    ):
         p = subprocess.run([sys.executable, "-m", "jaxadapt.cli", *args], capture_output=True, text=True, cwd=tmp_path)
         assert p.returncode == 2 and words in p.stderr and "Traceback" not in p.stderr, p.stderr
 
@@ -198,10 +279,14 @@ def test_sweep_and_tune_use_every_core_by_default(monkeypatch):
     assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=1"
     cli._host_devices(Namespace(command="sweep", devices=1))
     assert os.environ["XLA_FLAGS"].endswith(" --xla_force_host_platform_device_count=1")
-    code = ("import sys; from jaxadapt import cli; a = cli._parser().parse_args(['sweep', 'x', '--out', 'y']); "
-            "cli._host_devices(a); import jax; print(len(jax.devices()))")
+    code = (
+        "import sys; from jaxadapt import cli; a = cli._parser().parse_args(['sweep', 'x', '--out', 'y']); "
+        "cli._host_devices(a); import jax; print(len(jax.devices()))"
+    )
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**env, "JAX_PLATFORMS": "cpu"})
+    p = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env={**env, "JAX_PLATFORMS": "cpu"}
+    )
     assert p.stdout.strip() == str(os.cpu_count()), p.stderr
 
 

@@ -9,9 +9,9 @@ from helpers import paper_scenario, random_linear_design
 
 from jaxadapt import (
     TwoLinkArm,
-    plant_truth,
     matching_gain,
     place_observer_poles,
+    plant_truth,
     solve_lyapunov,
     spr_pair,
     to_observer_form,
@@ -90,7 +90,9 @@ def test_faddeev_leverrier_adjugate():
     np.testing.assert_allclose(a, np.poly(np.asarray(M))[1:], rtol=1e-10)
     s = 0.7 + 1.3j
     adj = sum(N[k] * s ** (3 - k) for k in range(4))
-    np.testing.assert_allclose(adj, np.linalg.inv(s * np.eye(4) - M) * np.polyval(np.poly(np.asarray(M)), s), rtol=1e-10)
+    np.testing.assert_allclose(
+        adj, np.linalg.inv(s * np.eye(4) - M) * np.polyval(np.poly(np.asarray(M)), s), rtol=1e-10
+    )
 
 
 def test_nominal_initialisation_matches_arm():

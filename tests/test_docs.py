@@ -33,9 +33,17 @@ def test_status_is_named_on_the_host_and_an_int_under_jit():
     assert [str(s) for s in Status] == ["ok", "diverged", "max_steps"]
     assert Status(jnp.asarray(1)) is Status.diverged and Status(np.int32(2)) is Status.max_steps
     assert f"{Status.ok}" == "ok" and Status.diverged == 1
+
     def rollout(status):
-        return jaxadapt.Rollout(ts=jnp.zeros(2), states=None, valid=jnp.ones(2, bool), final=None,
-                                t_final=jnp.asarray(0.0), status=status, num_steps=jnp.asarray(1))
+        return jaxadapt.Rollout(
+            ts=jnp.zeros(2),
+            states=None,
+            valid=jnp.ones(2, bool),
+            final=None,
+            t_final=jnp.asarray(0.0),
+            status=status,
+            num_steps=jnp.asarray(1),
+        )
 
     assert rollout(jnp.asarray(0)).status_name is Status.ok and str(rollout(jnp.asarray(0)).status_name) == "ok"
     batch = jax.jit(lambda r: r.status)(rollout(jnp.asarray([0, 1, 2])))
@@ -48,7 +56,9 @@ def test_k0_not_above_kstar_warns():
     (w,) = from_dict({"controller": {"K0": 100.0}}).warnings
     assert w.startswith("[controller] K0: 100 is not above ||k*|| = 228.8") and "Theorem 3" in w
     # the perturbed arm of Figures 8, 9 has ||k*|| = 176: K0 = 200 is then fine
-    assert from_dict({"plant": {"L1": 0.7, "L2": 1.3, "M1": 1.3, "M2": 0.7}, "controller": {"K0": 200.0}}).warnings == ()
+    assert (
+        from_dict({"plant": {"L1": 0.7, "L2": 1.3, "M1": 1.3, "M2": 0.7}, "controller": {"K0": 200.0}}).warnings == ()
+    )
 
 
 def test_k0_warning_on_stderr_and_in_summaries(tmp_path, monkeypatch, capsys):
@@ -63,8 +73,13 @@ def test_k0_warning_on_stderr_and_in_summaries(tmp_path, monkeypatch, capsys):
     assert err.startswith("jaxadapt: warning: [controller] K0: 100 is not above ||k*||")
     spec = from_spec_dict({"sweep": {"n": 2}, "cases": {"low": {"scenario": {"controller": {"K0": 100.0}}}, "ok": {}}})
     rows = {k: np.zeros(4) for k in columns(spec)}
-    rows.update(case=np.array(["low", "low", "ok", "ok"]), controller=np.array(["adaptive"] * 4),
-                status=np.array(["ok"] * 4), settled=np.ones(4, bool), index=np.array([0, 1, 0, 1]))
+    rows.update(
+        case=np.array(["low", "low", "ok", "ok"]),
+        controller=np.array(["adaptive"] * 4),
+        status=np.array(["ok"] * 4),
+        settled=np.ones(4, bool),
+        index=np.array([0, 1, 0, 1]),
+    )
     warnings = summarise(spec, rows)["warnings"]
     assert list(warnings) == ["low"] and "K0: 100 is not above" in warnings["low"][0]
 

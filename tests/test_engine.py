@@ -25,8 +25,16 @@ ROWS = 200
 HORIZON = 2.0  # shorter than the shipped 30 s: the rows, not the horizon, are the point
 RTOL = 1e-8  # the shipped scenarios' rtol
 #: numeric columns compared on rows where both engines agree the rollout is ok
-NUMERIC = ("final_max_abs_y", "peak_abs_u", "int_y2", "int_u2", "max_norm_K", "min_certificate_margin",
-           "final_B_error", "final_G_error")  # fmt: skip
+NUMERIC = (
+    "final_max_abs_y",
+    "peak_abs_u",
+    "int_y2",
+    "int_u2",
+    "max_norm_K",
+    "min_certificate_margin",
+    "final_B_error",
+    "final_G_error",
+)
 
 
 def _short(name: str) -> dict:
@@ -41,7 +49,7 @@ def _short(name: str) -> dict:
 @pytest.fixture(scope="module", params=SWEEPS)
 def both_engines(request):
     """The first ROWS rows of a shipped sweep's first case, each controller, both engines."""
-    spec = from_spec_dict(_short(request.param), REPO / "sweeps")
+    spec = from_spec_dict(_short(request.param), REPO / "sweeps", name=request.param)
     case = spec.cases[0]
     rows = {}
     for engine in ("unrolled", "diffrax"):
@@ -88,12 +96,14 @@ def test_engines_agree_on_shipped_sweeps(both_engines):
 
 
 def _arm_loops(n, box, seed=0):
-    from jaxadapt.setup import initial_state
+    from jaxadapt.assemble import initial_state
     from jaxadapt.sweep.samplers import Sampler, draw_batch
 
     sc = paper_scenario("fig5")
     design = dataclasses.replace(sc.design, realisation="reduced")
-    sample = draw_batch(Sampler(q0_low=jnp.full(2, -box), q0_high=jnp.full(2, box), perturb=0.3), sc, seed, np.arange(n))
+    sample = draw_batch(
+        Sampler(q0_low=jnp.full(2, -box), q0_high=jnp.full(2, box), perturb=0.3), sc, seed, np.arange(n)
+    )
     template = make_loop(sc.plant, design)
     state0 = jax.vmap(lambda i: initial_state(template, i))(sample.initial)
     return sc, design, template, sample.plant, state0
@@ -121,8 +131,10 @@ def test_rows_do_not_depend_on_the_batch_or_padding():
     swapped = run(*queue(np.r_[8:16, 0:8, 8:16]), 16)  # another order, other padding
     alone = run(*queue(np.r_[0:8, 8:16, 0:8]), 8)  # rollouts 8..15 queued, never integrated
     back = np.argsort(np.r_[8:16, 0:8])
-    for a, b in ((jax.tree_util.tree_map(lambda x: x[:16], whole), jax.tree_util.tree_map(lambda x: x[back], swapped)),
-                 (jax.tree_util.tree_map(lambda x: x[:8], whole), jax.tree_util.tree_map(lambda x: x[:8], alone))):  # fmt: skip
+    for a, b in (
+        (jax.tree_util.tree_map(lambda x: x[:16], whole), jax.tree_util.tree_map(lambda x: x[back], swapped)),
+        (jax.tree_util.tree_map(lambda x: x[:8], whole), jax.tree_util.tree_map(lambda x: x[:8], alone)),
+    ):
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
             np.testing.assert_array_equal(x, y)
     # padding beyond `count` is never integrated
@@ -157,3 +169,24 @@ def test_unrolled_vjp_is_the_plain_vjp():
     for a, b in zip(fast, plain):
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(b))))
         assert float(jnp.max(jnp.abs(b))) > 0
+
+
+def test_rows_unchanged_by_the_plant_redesign(both_engines):
+    """The engine's rows equal those computed before the plant-generic redesign
+    (tests/data/make_golden_rows.py, at commit 21ffaac): integers and flags exactly,
+    floats to rounding. (At XLA's default optimisation, outside the tests, they are
+    bit-identical; the test processes compile at O0 (conftest.py), which rounds
+    differently, by up to 1.2e-8 relative in the columns that end near zero.)"""
+    spec, rows = both_engines
+    golden = np.load(REPO / "tests" / "data" / "golden_rows.npz")
+    for controller in spec.controllers:
+        ours = rows["unrolled", controller]
+        prefix = f"{spec.name}/{controller}/"
+        keys = {k[len(prefix) :] for k in golden.files if k.startswith(prefix)}
+        assert keys == set(ours), keys ^ set(ours)
+        for key in keys:
+            want, got = golden[prefix + key], np.asarray(ours[key])
+            if want.dtype.kind == "f":
+                np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-300, err_msg=f"{controller} {key}")
+            else:
+                np.testing.assert_array_equal(got, want, err_msg=f"{controller} {key}")

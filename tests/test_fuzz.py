@@ -1,5 +1,5 @@
 """A fuzzed schema (issue 9, 6): mutations of valid scenario, sweep and tune files
-either load or are refused with a `ScenarioError` that names the field. Loading
+either load or are refused with a `ConfigError` that names the field. Loading
 goes through the loaders the command line uses (`load`, `load_spec` and the
 sweep's memory check, `load_problem`); a file that loads is valid input, and
 running valid input is what the rest of the suite tests.
@@ -19,8 +19,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from jaxadapt.errors import ConfigError
 from jaxadapt.reproduce import scenario_path
-from jaxadapt.scenario import ScenarioError, load, to_toml
+from jaxadapt.scenario import load, to_toml
 from jaxadapt.sweep import load_spec
 from jaxadapt.sweep.spec import check_sweep_memory
 from jaxadapt.tune.config import load_problem
@@ -110,8 +111,11 @@ def mutated(draw, raw: dict):
         elif op == "type":
             parent[last] = copy.deepcopy(draw(st.sampled_from(OTHER_TYPES)))  # never mutate the constants
         elif op == "number":
-            parent[last] = draw(st.sampled_from(NUMBERS) | st.floats(allow_nan=True, allow_infinity=True)
-                                | st.integers(-(2**63), 2**63 - 1))
+            parent[last] = draw(
+                st.sampled_from(NUMBERS)
+                | st.floats(allow_nan=True, allow_infinity=True)
+                | st.integers(-(2**63), 2**63 - 1)
+            )
         else:
             how = draw(st.sampled_from(["flatten", "wrap", "drop", "append", "transpose", "ragged"]))
             parent[last] = copy.deepcopy(_reshaped(parent[last], how))
@@ -128,7 +132,7 @@ def _check(load_fn, raw: dict, folder: Path):
     path = Path(f.name)
     try:
         load_fn(path)
-    except ScenarioError as e:
+    except ConfigError as e:
         msg = str(e)
         assert "\n" not in msg and FIELD.search(msg), f"no field named in {msg!r}"
     finally:
@@ -150,8 +154,15 @@ LINEAR = {
 
 def test_unmutated_files_are_valid(tmp_path):
     """The fuzzer's starting points load (so every refusal below is the mutation's)."""
-    for i, (fn, raw) in enumerate([(load, SCENARIO), (load, LINEAR), (_sweep_loader, _shipped("perturb30", "sweep")),
-                                   (_sweep_loader, _shipped("basin", "sweep")), (load_problem, _shipped("tune", "problem"))]):
+    for i, (fn, raw) in enumerate(
+        [
+            (load, SCENARIO),
+            (load, LINEAR),
+            (_sweep_loader, _shipped("perturb30", "sweep")),
+            (_sweep_loader, _shipped("basin", "sweep")),
+            (load_problem, _shipped("tune", "problem")),
+        ]
+    ):
         (tmp_path / f"{i}.toml").write_text(dumps(raw))
         fn(tmp_path / f"{i}.toml")
 

@@ -56,7 +56,14 @@ def _central(f, args, i, index, h):
 def test_grad_matches_finite_differences():
     loss, args = _loss_fn("continuous")
     grads = _grad_fn("continuous")(*args)
-    checks = [(0, None, 1e-4), (1, None, 1e-3), (2, (1, 0), 1e-4), (2, (1, 1), 1e-4), (2, (3, 2), 1e-4), (2, (3, 1), 1e-4)]
+    checks = [
+        (0, None, 1e-4),
+        (1, None, 1e-3),
+        (2, (1, 0), 1e-4),
+        (2, (1, 1), 1e-4),
+        (2, (3, 2), 1e-4),
+        (2, (3, 1), 1e-4),
+    ]
     for i, index, h in checks:
         g = grads[i] if index is None else grads[i][index]
         fd = _central(loss, args, i, index, h)

@@ -27,9 +27,17 @@ B = jnp.array([[0.4], [1.0]])
 
 def _rollout(excitation, t1, gamma=40.0, realisation="full"):
     design = Design(
-        A=A, C=C, G0=place_observer_poles(A, C, [-3.2, -3.3]), gamma_theta=jnp.asarray(gamma),
-        A_m=-jnp.eye(2), gamma_k=jnp.asarray(0.0), sigma0=jnp.asarray(0.0), K0=jnp.asarray(1.0), Q=jnp.eye(2),
-        mu=jnp.asarray(0.1), realisation=realisation,
+        A=A,
+        C=C,
+        G0=place_observer_poles(A, C, [-3.2, -3.3]),
+        gamma_theta=jnp.asarray(gamma),
+        A_m=-jnp.eye(2),
+        gamma_k=jnp.asarray(0.0),
+        sigma0=jnp.asarray(0.0),
+        K0=jnp.asarray(1.0),
+        Q=jnp.eye(2),
+        mu=jnp.asarray(0.1),
+        realisation=realisation,
     )
     plant = LinearPlant(A, C, G, B)
     assert np.max(np.linalg.eigvals(A + G @ C).real) < 0  # a stable plant: open loop, u = r(t)

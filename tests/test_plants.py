@@ -1,10 +1,10 @@
 """Physics of the arm: energy conservation, and its linearisation in observer coordinates."""
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import energy_drift
 from reference import arm_rhs
 
 from jaxadapt import TwoLinkArm, plant_truth
@@ -15,17 +15,10 @@ ARMS = [TwoLinkArm(), TwoLinkArm(0.7, 1.3, 1.3, 0.7), TwoLinkArm(1.2, 0.8, 0.9, 
 
 @pytest.mark.parametrize("arm", ARMS)
 def test_energy_conserved_without_torque(arm):
-    x0 = jnp.array([0.9, -1.7, 0.5, 1.1])
-    term = diffrax.ODETerm(lambda t, x, args: arm.vector_field(x, jnp.zeros(2)))
-    sol = diffrax.diffeqsolve(
-        term, diffrax.Dopri8(), 0.0, 10.0, 1e-3, x0, saveat=diffrax.SaveAt(ts=jnp.linspace(0, 10, 101)),
-        stepsize_controller=diffrax.PIDController(rtol=1e-13, atol=1e-13), max_steps=200_000,
-    )
-    E = jax.vmap(arm.energy)(sol.ys)
-    drift = jnp.max(jnp.abs(E - E[0])) / jnp.abs(E[0])
+    drift, ys = energy_drift(arm, jnp.array([0.9, -1.7, 0.5, 1.1]), 10.0)
     assert drift < 1e-9
     # and the motion is far from trivial (the arm swings through large angles)
-    assert jnp.ptp(sol.ys[:, 0]) > 1.0
+    assert jnp.ptp(ys[:, 0]) > 1.0
 
 
 @pytest.mark.parametrize("arm", ARMS)
@@ -34,7 +27,9 @@ def test_vector_field_matches_reference_transcription(arm):
     rng = np.random.default_rng(0)
     for _ in range(5):
         x, tau = rng.standard_normal(4), rng.standard_normal(2)
-        np.testing.assert_allclose(arm.vector_field(jnp.asarray(x), jnp.asarray(tau)), arm_rhs(p, x, tau), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(
+            arm.vector_field(jnp.asarray(x), jnp.asarray(tau)), arm_rhs(p, x, tau), rtol=1e-12, atol=1e-12
+        )
 
 
 @pytest.mark.parametrize("arm", ARMS)

@@ -22,7 +22,8 @@ def _result(t1=150.0, settling=4.4, dt=0.05):
     y = np.hstack([0.8 * decay * np.cos(t)[:, None], -0.8 * decay])
     return SimpleNamespace(
         rollout=SimpleNamespace(ts=t, valid=np.ones(len(t), bool), states=SimpleNamespace(B_hat=B, G_hat=G, K=K)),
-        signals={"y": y, "u": 10 * y}, summary={"settling_time": settling},
+        signals={"y": y, "u": 10 * y},
+        summary={"settling_time": settling},
     )
 
 

@@ -9,7 +9,7 @@ from reference import flatten
 from scipy.integrate import solve_ivp
 
 from jaxadapt import Integrator, initial_state, make_loop, simulate
-from jaxadapt.setup import Initial
+from jaxadapt.assemble import Initial
 
 
 def _compare(loop, design, state0, t1, integrator):
@@ -18,7 +18,9 @@ def _compare(loop, design, state0, t1, integrator):
     assert int(r.status) == 0
     ours = np.stack([flatten(jax.tree_util.tree_map(lambda x: x[i], r.states)) for i in range(len(ts))])
     dense = dense_of(loop, design)
-    sol = solve_ivp(dense.rhs, (0.0, t1), flatten(state0), method="DOP853", t_eval=np.asarray(ts), rtol=1e-12, atol=1e-12)
+    sol = solve_ivp(
+        dense.rhs, (0.0, t1), flatten(state0), method="DOP853", t_eval=np.asarray(ts), rtol=1e-12, atol=1e-12
+    )
     assert sol.success
     ref = sol.y.T
     # relative error, guarded near zero crossings; states that stay zero are compared absolutely
@@ -36,7 +38,13 @@ def test_arm_rollout_matches_scipy(name):
 
 def test_arm_rollout_with_sigma_active_matches_scipy():
     sc = paper_scenario("fig6_7")
-    design = type(sc.design)(**{**{f: getattr(sc.design, f) for f in sc.design.__dataclass_fields__}, "K0": jnp.asarray(150.0), "sigma0": jnp.asarray(0.5)})
+    design = type(sc.design)(
+        **{
+            **{f: getattr(sc.design, f) for f in sc.design.__dataclass_fields__},
+            "K0": jnp.asarray(150.0),
+            "sigma0": jnp.asarray(0.5),
+        }
+    )
     loop = make_loop(sc.plant, design)
     _compare(loop, design, initial_state(loop, sc.initial), 3.0, Integrator(rtol=1e-11, atol=1e-12))
 

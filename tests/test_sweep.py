@@ -16,8 +16,9 @@ import pytest
 
 from jaxadapt import TwoLinkArm, plant_truth
 from jaxadapt.cli import main as cli_main
+from jaxadapt.errors import SweepFileError
 from jaxadapt.run import run
-from jaxadapt.scenario import ScenarioError, from_dict
+from jaxadapt.scenario import from_dict
 from jaxadapt.sweep import (
     ResumeError,
     Runner,
@@ -142,13 +143,18 @@ def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_
     the reference's first 9 rows."""
     path = write_sweep(tmp_path, 1, controllers=["adaptive"])  # 9 chunks: some left when the third appears
     out = tmp_path / "out"
-    flags = {"XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"}  # conftest's and 2
+    flags = {
+        "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+    }  # conftest's and 2
     with open(tmp_path / "stdout", "w") as so, open(tmp_path / "stderr", "w") as se:
         # niced, so that this process's polling is not starved on a busy machine
         proc = _cli(
-            ["sweep", str(path), "--out", str(out), "--devices", "2"], flags, stdout=so, stderr=se,
+            ["sweep", str(path), "--out", str(out), "--devices", "2"],
+            flags,
+            stdout=so,
+            stderr=se,
             prefix=("nice", "-n", "19"),
-        )  # fmt: skip
+        )
         try:
             t0 = time.monotonic()
             while time.monotonic() - t0 < 240 and proc.poll() is None:
@@ -175,7 +181,12 @@ def test_unstable_sample_is_data_and_rows_match_single_runs(tmp_path):
     rows equal `jaxadapt.run.run` of the same samples, written as scenario files."""
     raw = tomllib.loads(SWEEP.format(base=FIG5.as_posix(), chunk=64, controllers='["adaptive", "frozen"]'))
     raw["sweep"].pop("n")
-    raw["sample"] = {"q0": "points", "q0_points": [[0.3, -0.2], [2.5, 2.5], [-0.5, 0.4]], "percent": 20, "spread_K": 0.002}
+    raw["sample"] = {
+        "q0": "points",
+        "q0_points": [[0.3, -0.2], [2.5, 2.5], [-0.5, 0.4]],
+        "percent": 20,
+        "spread_K": 0.002,
+    }
     spec = from_spec_dict(raw, ".")
     run_sweep(spec, tmp_path / "out", progress=False, plots=False)
     rows = read_table(tmp_path / "out" / "rollouts.csv")
@@ -236,15 +247,24 @@ def _spec(**sections):
         ({"sample": {"percent": -5}}, r"\[sample\] percent: must be non-negative"),
         ({"sample": {"percent": 120}}, r"\[sample\] percent: must be below 100"),
         ({"sample": {"spread_K": -0.1}}, r"\[sample\] spread_K: must be non-negative"),
-        ({"sample": {"q0": "grid", "q0_low": [-1, -1], "q0_high": [1, 1], "q0_num": [0, 41]}}, r"\[sample\] q0_num\[0\]: empty grid"),
+        (
+            {"sample": {"q0": "grid", "q0_low": [-1, -1], "q0_high": [1, 1], "q0_num": [0, 41]}},
+            r"\[sample\] q0_num\[0\]: empty grid",
+        ),
         ({"sample": {"q0": "points", "q0_points": []}}, r"\[sample\] q0_points: empty"),
         ({"sample": {"q0": "grid", "q0_low": [-1, -1], "q0_num": 3}}, r"\[sample\] q0_high: required"),
-        ({"sample": {"q0": "uniform", "q0_low": ["-pi/2", 0], "q0_high": ["pie", 1]}}, r"\[sample\] q0_high\[0\]: cannot read"),
+        (
+            {"sample": {"q0": "uniform", "q0_low": ["-pi/2", 0], "q0_high": ["pie", 1]}},
+            r"\[sample\] q0_high\[0\]: cannot read",
+        ),
         ({"sample": {"q0": "uniform", "q0_low": [1, 1], "q0_high": [0, 2]}}, r"\[sample\] q0_high: must not be below"),
         ({"sample": {"parameters": ["L3"]}}, r"\[sample\] parameters"),
         ({"sweep": {"controllers": ["adaptive", "fixed"]}}, r"\[sweep\] controllers"),
         ({"sweep": {"chunk": 0}}, r"\[sweep\] chunk: must be positive"),
-        ({"sweep": {"n": 5}, "sample": {"q0": "points", "q0_points": [[0, 0]]}}, r"\[sweep\] n: q0 = 'points' defines 1"),
+        (
+            {"sweep": {"n": 5}, "sample": {"q0": "points", "q0_points": [[0, 0]]}},
+            r"\[sweep\] n: q0 = 'points' defines 1",
+        ),
         ({"scenario": {"plant": {"L1": -1.0}}}, r"\[scenario\] \[plant\] L1: must be positive"),
         ({"scenario": {"plant": {"L9": 1.0}}}, r"\[scenario\] \[plant\] L9: unknown key"),
         ({"scenario": {"random_init": {"spread_K": 0.1}}}, r"use \[sample\] spread_B_hat"),
@@ -255,22 +275,24 @@ def _spec(**sections):
     ],
 )
 def test_bad_sweep_files_name_the_field(sections, message):
-    with pytest.raises(ScenarioError, match=message):
+    with pytest.raises(SweepFileError, match=message):
         _spec(**sections)
 
 
 def test_n_required_and_missing_base(tmp_path):
-    with pytest.raises(ScenarioError, match=r"\[sweep\] n: required"):
+    with pytest.raises(SweepFileError, match=r"\[sweep\] n: required"):
         from_spec_dict({"sample": {"q0": "uniform", "q0_low": [0, 0], "q0_high": [1, 1]}})
-    with pytest.raises(ScenarioError, match=r"\[sweep\] base: no such file"):
+    with pytest.raises(SweepFileError, match=r"\[sweep\] base: no such file"):
         from_spec_dict({"sweep": {"n": 1, "base": "nope.toml"}}, tmp_path)
 
 
 def test_grid_order_angles_and_frozen_design():
     spec = from_spec_dict(
-        {"sweep": {"controllers": ["adaptive", "frozen"]},
-         "sample": {"q0": "grid", "q0_low": ["-pi/2", "-pi/4"], "q0_high": ["pi/2", "2*pi/8"], "q0_num": [3, 2]}}
-    )  # fmt: skip
+        {
+            "sweep": {"controllers": ["adaptive", "frozen"]},
+            "sample": {"q0": "grid", "q0_low": ["-pi/2", "-pi/4"], "q0_high": ["pi/2", "2*pi/8"], "q0_num": [3, 2]},
+        }
+    )
     case = spec.cases[0]
     assert case.n == 6 and spec.total == 12
     grid = np.asarray(case.sampler.q0_grid)
@@ -352,8 +374,10 @@ def test_resume_recomputes_missing_and_damaged_chunks(tmp_path, capsys):
     for p in chunks:
         assert manifest["sha256"][f"chunks/{p.name}"] == hashlib.sha256(p.read_bytes()).hexdigest()
     damaged = {
-        "default.adaptive.00000.npz": "truncated", "default.adaptive.00001.npz": "zeroed",
-        "default.adaptive.00002.npz": "bit-flipped", "default.frozen.00000.npz": "swapped",
+        "default.adaptive.00000.npz": "truncated",
+        "default.adaptive.00001.npz": "zeroed",
+        "default.adaptive.00002.npz": "bit-flipped",
+        "default.frozen.00000.npz": "swapped",
     }
     for name, how in damaged.items():
         _damage(out / "chunks" / name, how)

@@ -37,8 +37,12 @@ def test_two_processes_give_the_one_process_table(tmp_path: Path):
     procs = [
         subprocess.Popen(
             [sys.executable, "-c", WORKER, address, str(rank), str(path), str(tmp_path / "multi")],
-            env=env, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
+            env=env,
+            cwd=REPO,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         for rank in (0, 1)
     ]
     errors = [p.communicate(timeout=300)[1] for p in procs]

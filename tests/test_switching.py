@@ -39,8 +39,13 @@ def test_off_drops_sigma_and_keeps_the_gradient_law():
 
 def test_off_vector_field_matches_dense_transcription():
     sc = paper_scenario()
-    d = type(sc.design)(**{**{f: getattr(sc.design, f) for f in sc.design.__dataclass_fields__}, "switch": "off",
-                           "K0": jnp.asarray(0.5)})
+    d = type(sc.design)(
+        **{
+            **{f: getattr(sc.design, f) for f in sc.design.__dataclass_fields__},
+            "switch": "off",
+            "K0": jnp.asarray(0.5),
+        }
+    )
     loop = make_loop(sc.plant, d)
     for i in range(3):
         state = random_state(loop, jax.random.PRNGKey(i))

@@ -1,12 +1,11 @@
 """The three-link arm (n = 6, m = 3): its physics, its linearisation, and the closed
 loop built on it against the literal dense transcription."""
 
-import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import dense_of, random_state
+from helpers import dense_of, energy_drift, random_state, reduced_against_full
 from reference import flatten, three_link_rhs
 
 from jaxadapt import ThreeLinkArm, from_dict, make_loop, plant_truth
@@ -20,15 +19,9 @@ def _params(arm):
 
 @pytest.mark.parametrize("arm", ARMS)
 def test_energy_conserved_without_torque(arm):
-    x0 = jnp.array([0.9, -1.7, 0.6, 0.5, 1.1, -0.8])
-    term = diffrax.ODETerm(lambda t, x, args: arm.vector_field(x, jnp.zeros(3)))
-    sol = diffrax.diffeqsolve(
-        term, diffrax.Dopri8(), 0.0, 5.0, 1e-3, x0, saveat=diffrax.SaveAt(ts=jnp.linspace(0, 5, 51)),
-        stepsize_controller=diffrax.PIDController(rtol=1e-13, atol=1e-13), max_steps=400_000,
-    )
-    E = jax.vmap(arm.energy)(sol.ys)
-    assert jnp.max(jnp.abs(E - E[0])) / jnp.abs(E[0]) < 1e-9
-    assert jnp.ptp(sol.ys[:, 0]) > 1.0  # a large, chaotic swing, not a trivial motion
+    drift, ys = energy_drift(arm, jnp.array([0.9, -1.7, 0.6, 0.5, 1.1, -0.8]), 5.0)
+    assert drift < 1e-9
+    assert jnp.ptp(ys[:, 0]) > 1.0  # a large, chaotic swing, not a trivial motion
 
 
 @pytest.mark.parametrize("arm", ARMS)
@@ -88,18 +81,5 @@ def test_closed_loop_matches_dense_transcription():
 
 def test_reduced_filters_reproduce_full_at_n6():
     """The Faddeev-LeVerrier realisation of the filters (8), (15) at n = 6."""
-    from jaxadapt import FilterBank
-
-    A = jnp.asarray(from_dict({"plant": {"kind": "three_link_arm"}}).design.A_m)
-    full, red = FilterBank(A, "full"), FilterBank(A, "reduced")
-    s = lambda t: jnp.stack([jnp.sin(1.3 * t), jnp.cos(0.4 * t) + t / 5, jnp.exp(-t)])  # noqa: E731
-
-    def solve(bank):
-        term = diffrax.ODETerm(lambda t, F, args: bank.derivative(F, s(t)))
-        sol = diffrax.diffeqsolve(
-            term, diffrax.Dopri8(), 0.0, 3.0, 1e-3, bank.init(3), saveat=diffrax.SaveAt(ts=jnp.linspace(0, 3, 7)),
-            stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-14), max_steps=100_000,
-        )
-        return jax.vmap(bank.matrices)(sol.ys)
-
-    np.testing.assert_allclose(solve(red), solve(full), rtol=1e-9, atol=1e-9)
+    red, full = reduced_against_full(from_dict({"plant": {"kind": "three_link_arm"}}).design.A_m, 3.0)
+    np.testing.assert_allclose(red, full, rtol=1e-9, atol=1e-9)

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from jaxadapt.design import certificate_margin, place_observer_poles, spr_pair
-from jaxadapt.scenario import ScenarioError, load
+from jaxadapt.errors import TuneFileError
+from jaxadapt.scenario import load
 from jaxadapt.tune import cli
 from jaxadapt.tune.config import from_dict, load_problem
 from jaxadapt.tune.objective import make_batch
@@ -88,8 +89,9 @@ def problem(tune_file):
 
 def _evaluate(problem, tunable, batch, objective=None):
     params, static = eqx.partition(tunable, problem.spec)
-    loss, parts, grads = loss_and_grad(params, static, batch, tuple(problem.ts.tolist()), problem.integrator,
-                                       objective or problem.objective)
+    loss, parts, grads = loss_and_grad(
+        params, static, batch, tuple(problem.ts.tolist()), problem.integrator, objective or problem.objective
+    )
     return float(loss), jax.device_get(parts), grads
 
 
@@ -101,9 +103,14 @@ def _off_default(problem):
     return eqx.tree_at(
         lambda t: (t.observer_poles, t.reference_poles, t.Q, t.K0, t.K_offset, t.mu),
         t,
-        (t.observer_poles + 0.2 * jax.random.normal(k[0], (4,)), t.reference_poles + 0.3 * jax.random.normal(k[1], (4,)),
-         t.Q + 0.3 * jnp.tril(jax.random.normal(k[2], (4, 4))), jnp.asarray(inverse_positive(150.0, 300.0)),
-         0.02 * jax.random.normal(k[3], (2, 4)), jnp.asarray(0.3)),
+        (
+            t.observer_poles + 0.2 * jax.random.normal(k[0], (4,)),
+            t.reference_poles + 0.3 * jax.random.normal(k[1], (4,)),
+            t.Q + 0.3 * jnp.tril(jax.random.normal(k[2], (4, 4))),
+            jnp.asarray(inverse_positive(150.0, 300.0)),
+            0.02 * jax.random.normal(k[3], (2, 4)),
+            jnp.asarray(0.3),
+        ),
     )
 
 
@@ -151,21 +158,27 @@ def test_certificate_margin_matches_its_literal_form(problem):
     """The closed-form margin (engine, objective, metrics) equals (35) written with
     an SVD spectral norm, at an off-default design with the sigma term active."""
     d = _off_default(problem).design()
-    from jaxadapt.setup import make_loop
+    from jaxadapt.assemble import make_loop
 
     loop = make_loop(problem.base.plant, d)
     filters = loop.regulator.filters
     k = jax.random.split(jax.random.PRNGKey(0), 3)
-    state = loop.init(jnp.zeros(4), jnp.zeros(4), problem.base.initial.B_hat, problem.base.initial.G_hat,
-                      problem.base.initial.K)
-    state = state._replace(Y=jax.random.normal(k[0], state.Y.shape),
-                           B_hat=state.B_hat * (1 + 0.1 * jax.random.normal(k[1], state.B_hat.shape)))
+    state = loop.init(
+        jnp.zeros(4), jnp.zeros(4), problem.base.initial.B_hat, problem.base.initial.G_hat, problem.base.initial.K
+    )
+    state = state._replace(
+        Y=jax.random.normal(k[0], state.Y.shape),
+        B_hat=state.B_hat * (1 + 0.1 * jax.random.normal(k[1], state.B_hat.shape)),
+    )
     P = spr_pair(d.A_m, d.C, d.Q)[0]
     Yi, B, K, C = filters.matrices(state.Y), state.B_hat, state.K, d.C
     YB = jnp.concatenate([Yi[i] @ B for i in range(Yi.shape[0])], axis=1)
     YBk = sum(Yi[i] @ B @ K[:, i] for i in range(Yi.shape[0]))
-    literal = (d.mu * jnp.min(jnp.linalg.eigvalsh(P)) - jnp.linalg.norm(P @ YB @ YB.T @ C.T @ C, ord=2)
-               - d.sigma0 * jnp.linalg.norm(P @ YBk) * jnp.linalg.norm(C, ord=2))  # fmt: skip
+    literal = (
+        d.mu * jnp.min(jnp.linalg.eigvalsh(P))
+        - jnp.linalg.norm(P @ YB @ YB.T @ C.T @ C, ord=2)
+        - d.sigma0 * jnp.linalg.norm(P @ YBk) * jnp.linalg.norm(C, ord=2)
+    )
     ours = certificate_margin(P, d.mu, C, d.sigma0, Yi, B, K)
     np.testing.assert_allclose(ours, literal, rtol=1e-10)
     assert float(literal) < 0  # a margin that is violated, so both norms matter
@@ -179,7 +192,6 @@ def batch(problem):
     return make_batch(problem.sampler, problem.base, 5, jnp.arange(3))
 
 
-
 def test_fallen_rollouts_fold_only_states_within_the_limits(problem):
     """A fall ends with a step that can leave the limits by orders of magnitude (RK4:
     |y| 4e7 rad seen). The stop state is not folded, so every fallen rollout's cost
@@ -189,8 +201,9 @@ def test_fallen_rollouts_fold_only_states_within_the_limits(problem):
 
     # sweeps/tune.toml's sampler and seed: its first batch's rollout 372 falls at
     # t = 1.1 s with |y| = 4e7 rad at the stop (the defaults, RK4 at h = 0.01 s)
-    shipped = Sampler(q0_low=jnp.array([-0.5, -0.5]), q0_high=jnp.array([0.5, 0.5]), perturb=0.3,
-                      spread_B_hat=0.2, spread_G_hat=0.2)  # fmt: skip
+    shipped = Sampler(
+        q0_low=jnp.array([-0.5, -0.5]), q0_high=jnp.array([0.5, 0.5]), perturb=0.3, spread_B_hat=0.2, spread_G_hat=0.2
+    )
     batch = make_batch(shipped, problem.base, 1, jnp.array([372, 337, 0]))
     loss, parts, grads = _evaluate(problem, problem.tunable, batch)
     assert parts["status"][0] != 0 and parts["final_max_abs_y"][0] > 1e6  # the case at issue is in the batch
@@ -204,6 +217,7 @@ def test_fallen_rollouts_fold_only_states_within_the_limits(problem):
     cap = float(objective.cost_cap)
     assert np.isfinite(loss) and loss <= cap + float(objective.fall_weight) + float(objective.certificate_weight) * cap
     assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree_util.tree_leaves(grads))
+
 
 def test_gradient_matches_central_differences(problem, batch):
     """Every trained leaf, along a random direction, to 1e-4 relative (float64)."""
@@ -248,7 +262,9 @@ def test_gradient_with_a_falling_rollout_matches_central_differences(problem, ba
         leaf = getattr(tunable, name)
         v = jax.random.normal(jax.random.PRNGKey(len(name)), jnp.shape(leaf))
         shifted = lambda s: eqx.tree_at(lambda t: getattr(t, name), tunable, leaf + s * v)  # noqa: E731
-        fd = (_evaluate(problem, shifted(h), fell, objective)[0] - _evaluate(problem, shifted(-h), fell, objective)[0]) / (2 * h)
+        fd = (
+            _evaluate(problem, shifted(h), fell, objective)[0] - _evaluate(problem, shifted(-h), fell, objective)[0]
+        ) / (2 * h)
         ad = float(jnp.sum(getattr(grads, name) * v))
         assert np.isfinite(ad) and abs(ad) > 1e-8, name
         assert abs(ad - fd) <= 1e-4 * abs(fd), f"{name}: AD {ad:.10g} vs FD {fd:.10g}"
@@ -259,14 +275,18 @@ def test_certificate_is_the_only_channel_of_Q_and_mu(problem, batch):
     obj = problem.objective
     _, parts, on = _evaluate(problem, tunable, batch)
     assert np.all(parts["certificate"] > 0)  # the margin is violated along these rollouts
-    _, _, off = _evaluate(problem, tunable, batch, eqx.tree_at(lambda o: o.certificate_weight, obj, jnp.zeros((), float)))
+    _, _, off = _evaluate(
+        problem, tunable, batch, eqx.tree_at(lambda o: o.certificate_weight, obj, jnp.zeros((), float))
+    )
     for name in ("Q", "mu"):
         assert float(jnp.max(jnp.abs(getattr(on, name)))) > 0, name
         assert float(jnp.max(jnp.abs(getattr(off, name)))) == 0.0, name
     assert float(jnp.max(jnp.abs(off.gamma_k))) > 0  # the loop's constants still have a gradient
     # near the upright (both violating terms scale with the state) the certificate holds everywhere:
     # active weight, no violation, no gradient
-    tiny = batch._replace(initial=batch.initial._replace(plant=1e-9 * batch.initial.plant, x_hat=1e-9 * batch.initial.x_hat))
+    tiny = batch._replace(
+        initial=batch.initial._replace(plant=1e-9 * batch.initial.plant, x_hat=1e-9 * batch.initial.x_hat)
+    )
     _, parts, held = _evaluate(problem, tunable, tiny)
     assert np.all(parts["certificate"] == 0)
     for name in ("Q", "mu"):
@@ -280,9 +300,14 @@ def test_certificate_is_the_only_channel_of_Q_and_mu(problem, batch):
 def trained(problem, tmp_path_factory):
     sizes = []
     out = tmp_path_factory.mktemp("run")
-    result = train(problem, out, progress=False,
-                   callback=lambda it, row: sizes.append((loss_and_grad._cached._cache_size(),
-                                                          apply_update._cached._cache_size())))
+    result = train(
+        problem,
+        out,
+        progress=False,
+        callback=lambda it, row: sizes.append(
+            (loss_and_grad._cached._cache_size(), apply_update._cached._cache_size())
+        ),
+    )
     return result, sizes, out
 
 
@@ -363,7 +388,10 @@ def test_cli_writes_a_loadable_tuned_scenario(tune_file, problem, tmp_path):
         ({"tunable": {"train": ["mu"]}, "objective": {"certificate_weight": 0.0}}, "certificate_weight"),
         ({"validate": {"seed": 5}}, "[validate] seed"),
         ({"tunable": {"reference_poles": [-1.0, -2.0, -3.0, 1.0]}}, "[tunable] reference_poles"),
-        ({"tunable": {"observer_poles": [-2.0, -3.0, -3.0, -3.0]}}, "[tunable] observer_poles: [-2.0, -3.0, -3.0, -3.0] do not"),
+        (
+            {"tunable": {"observer_poles": [-2.0, -3.0, -3.0, -3.0]}},
+            "[tunable] observer_poles: [-2.0, -3.0, -3.0, -3.0] do not",
+        ),
         ({"objective": {"saturation": "clip"}}, "[objective] saturation: must be one of ['tanh', 'log']"),
         ({"objective": {"barrier_angle": 0.0}}, "[objective] barrier_angle"),
         ({"objective": {"barrier_weight": -1.0}}, "[objective] barrier_weight"),
@@ -388,7 +416,7 @@ def test_tune_file_errors_name_the_field(patch, message):
     raw = {"problem": {"base": str(BASE)}, "batch": {"seed": 5}}
     for section, values in patch.items():
         raw.setdefault(section, {}).update(values)
-    with pytest.raises(ScenarioError) as e:
+    with pytest.raises(TuneFileError) as e:
         from_dict(raw)
     assert message in str(e.value)
 
@@ -399,8 +427,10 @@ def test_saturations_bound_the_cost_and_keep_its_slope():
     from jaxadapt.tune.objective import Objective
 
     x = jnp.array([0.0, 1.0, 50.0, 1e3])
-    for sat, value, slope in (("tanh", lambda v: 10 * np.tanh(v / 10), lambda v: 1 - np.tanh(v / 10) ** 2),
-                              ("log", lambda v: 10 * np.log1p(v / 10), lambda v: 10 / (10 + v))):  # fmt: skip
+    for sat, value, slope in (
+        ("tanh", lambda v: 10 * np.tanh(v / 10), lambda v: 1 - np.tanh(v / 10) ** 2),
+        ("log", lambda v: 10 * np.log1p(v / 10), lambda v: 10 / (10 + v)),
+    ):
         o = Objective(cost_cap=10.0, saturation=sat)
         np.testing.assert_allclose(o.saturate(x), value(np.asarray(x)), rtol=1e-14)
         np.testing.assert_allclose(jax.vmap(jax.grad(o.saturate))(x), slope(np.asarray(x)), rtol=1e-12, atol=1e-300)

@@ -221,11 +221,13 @@ def runs(tmp_path_factory):
 
 def _loss(problem, tunable, step=0):
     """The forward loss of `tunable` on the batch of step `step`, outside the search."""
-    batch = make_batch(problem.sampler, problem.base, problem.config["batch"]["seed"],
-                       jnp.asarray(problem.batch_indices(step)))  # fmt: skip
+    batch = make_batch(
+        problem.sampler, problem.base, problem.config["batch"]["seed"], jnp.asarray(problem.batch_indices(step))
+    )
     params, static = eqx.partition(tunable, problem.spec)
-    loss, _ = search.forward_loss(params, static, batch, tuple(problem.ts.tolist()), problem.integrator,
-                                  problem.objective)  # fmt: skip
+    loss, _ = search.forward_loss(
+        params, static, batch, tuple(problem.ts.tolist()), problem.integrator, problem.objective
+    )
     return float(loss)
 
 
@@ -239,7 +241,9 @@ def test_baseline_is_no_worse_than_the_default_on_the_same_batch(runs, method):
     assert tuned <= default
     for row in result.history:
         if row["replaced"]:
-            assert row["loss"] < row["previous_loss"] and row["best_candidate_loss"] == pytest.approx(row["loss"], rel=1e-12)
+            assert row["loss"] < row["previous_loss"] and row["best_candidate_loss"] == pytest.approx(
+                row["loss"], rel=1e-12
+            )
         else:
             assert row["loss"] == row["previous_loss"] and row["best_candidate_loss"] >= row["previous_loss"]
     assert [r["loss"] for r in result.history] == sorted(r["loss"] for r in result.history)[::-1]

@@ -28,14 +28,18 @@ def arm_batch(n, realisation="reduced", box=np.pi / 3, seed=0):
     """n perturbed arms (+-30 %) around fig5, q(0) in a box; the design is concrete."""
     sc = paper_scenario("fig5")
     design = with_realisation(sc.design, realisation)
-    sample = draw_batch(Sampler(q0_low=jnp.full(2, -box), q0_high=jnp.full(2, box), perturb=0.3), sc, seed, np.arange(n))
+    sample = draw_batch(
+        Sampler(q0_low=jnp.full(2, -box), q0_high=jnp.full(2, box), perturb=0.3), sc, seed, np.arange(n)
+    )
     template = make_loop(sc.plant, design)
     state0 = jax.vmap(lambda init: initial_state(template, init))(sample.initial)
     return template, sample.plant, state0
 
 
 def relative_error(a, b):
-    num = max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    num = max(
+        float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b))
+    )
     den = max(float(jnp.max(jnp.abs(x))) for x in jax.tree_util.tree_leaves(a))
     return num / den
 
@@ -86,9 +90,9 @@ def test_unrolled_field_with_traced_design():
         def one(wrap, plant, state):
             return wrap(eqx.tree_at(lambda lp: lp.plant, loop, plant).vector_field)(0.0, state, None)
 
-        return jax.vmap(lambda p, s: one(lambda f: f, p, s))(plants, states), jax.vmap(lambda p, s: one(Unrolled, p, s))(
-            plants, states
-        )
+        return jax.vmap(lambda p, s: one(lambda f: f, p, s))(plants, states), jax.vmap(
+            lambda p, s: one(Unrolled, p, s)
+        )(plants, states)
 
     plain, fast = both(template.regulator.A_m, plants, states)
     assert relative_error(plain, fast) < 1e-12
@@ -171,8 +175,11 @@ def test_simulate_batch_fixed_step_equals_vmap_simulate():
     integrator = Integrator(solver="rk4", dt=0.01, y_max=1.0)  # some start or swing beyond 1 rad
     final, status, steps = _rollouts(template, plants, state0, integrator, 2.0)
     assert 0 < int(jnp.sum(status == 1)) < 12
-    out = jax.jit(lambda p, s: simulate_batch(eqx.tree_at(lambda lp: lp.plant, template, p), s, 2.0, integrator,
-                                              loop_axes=_plant_axes(template), lanes=5))(plants, state0)  # fmt: skip
+    out = jax.jit(
+        lambda p, s: simulate_batch(
+            eqx.tree_at(lambda lp: lp.plant, template, p), s, 2.0, integrator, loop_axes=_plant_axes(template), lanes=5
+        )
+    )(plants, state0)
     np.testing.assert_array_equal(out.status, status)
     np.testing.assert_array_equal(out.num_steps, steps)
     assert relative_error(final, out.final) < 1e-12
@@ -180,8 +187,16 @@ def test_simulate_batch_fixed_step_equals_vmap_simulate():
 
 def test_simulate_batch_adaptive_matches_vmap_simulate(adaptive_reference):
     template, plants, state0, (final, status, steps) = adaptive_reference
-    out = jax.jit(lambda p, s: simulate_batch(eqx.tree_at(lambda lp: lp.plant, template, p), s, 1.0, Integrator(**ADAPTIVE),
-                                              loop_axes=_plant_axes(template), lanes=3))(plants, state0)  # fmt: skip
+    out = jax.jit(
+        lambda p, s: simulate_batch(
+            eqx.tree_at(lambda lp: lp.plant, template, p),
+            s,
+            1.0,
+            Integrator(**ADAPTIVE),
+            loop_axes=_plant_axes(template),
+            lanes=3,
+        )
+    )(plants, state0)
     np.testing.assert_array_equal(out.status, status)
     # diffrax's step-size rule, up to rounding in the error norm: the same steps within one
     assert int(jnp.max(jnp.abs(out.num_steps - steps))) <= 1
@@ -190,7 +205,9 @@ def test_simulate_batch_adaptive_matches_vmap_simulate(adaptive_reference):
 
 def _plant_axes(template):
     none = jax.tree_util.tree_map(lambda _: None, template)
-    return eqx.tree_at(lambda lp: lp.plant, none, jax.tree_util.tree_map(lambda _: 0, template.plant), is_leaf=lambda x: x is None)
+    return eqx.tree_at(
+        lambda lp: lp.plant, none, jax.tree_util.tree_map(lambda _: 0, template.plant), is_leaf=lambda x: x is None
+    )
 
 
 def test_reduced_realisation_reproduces_full_over_a_rollout():

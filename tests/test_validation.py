@@ -54,17 +54,21 @@ def test_defaults_are_valid_and_documented_values():
     sc = from_dict({})
     assert sc.config["controller"]["K0"] == 300.0 and sc.config["controller"]["switch"] == "continuous"
     assert sc.config["simulation"]["t1"] == 20.0 and sc.config["simulation"]["save_dt"] == 0.01
-    np.testing.assert_allclose(np.sort(np.linalg.eigvals(sc.design.A + sc.design.G0 @ sc.design.C).real), [-6, -5, -4, -3], atol=1e-8)
+    np.testing.assert_allclose(
+        np.sort(np.linalg.eigvals(sc.design.A + sc.design.G0 @ sc.design.C).real), [-6, -5, -4, -3], atol=1e-8
+    )
 
 
 def test_linear_plant_scenario():
     A = [[0.0, 1.0], [-2.0, -3.0]]
-    sc = from_dict({
-        "plant": {"kind": "linear", "G": [[0.5], [0.1]], "B": [[0.0], [1.0]], "x0": [1.0, 0.0]},
-        "observer": {"A": A, "C": [[1.0, 0.0]], "poles": [-2.0, -3.0]},
-        "controller": {"A_m": [[-1.0, 0.0], [0.0, -2.0]]},
-        "simulation": {"t1": 2.0},
-    })
+    sc = from_dict(
+        {
+            "plant": {"kind": "linear", "G": [[0.5], [0.1]], "B": [[0.0], [1.0]], "x0": [1.0, 0.0]},
+            "observer": {"A": A, "C": [[1.0, 0.0]], "poles": [-2.0, -3.0]},
+            "controller": {"A_m": [[-1.0, 0.0], [0.0, -2.0]]},
+            "simulation": {"t1": 2.0},
+        }
+    )
     assert sc.design.A.shape == (2, 2) and sc.initial.K.shape == (1, 2)
 
 

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import dense_of, paper_scenario, random_linear_design, random_state
+from helpers import dense_of, paper_scenario, random_linear_design, random_state, reduced_against_full
 from reference import flatten
 
 from jaxadapt import make_loop
@@ -23,7 +23,9 @@ def test_arm_vector_field_matches_dense(switch):
     sc = paper_scenario()
     design = sc.design
     for K0 in (0.5, 2.0, 1e3):  # sigma fully on, ramping, off
-        d = type(design)(**{**{f: getattr(design, f) for f in design.__dataclass_fields__}, "switch": switch, "K0": jnp.asarray(K0)})
+        d = type(design)(
+            **{**{f: getattr(design, f) for f in design.__dataclass_fields__}, "switch": switch, "K0": jnp.asarray(K0)}
+        )
         loop = make_loop(sc.plant, d)
         for i in range(3):
             _compare(loop, d, jax.random.PRNGKey(10 * i + int(K0)))
@@ -51,21 +53,6 @@ def test_certificate_margin_matches_dense():
 
 def test_reduced_filters_are_the_full_filters():
     """The Faddeev-LeVerrier realisation reproduces X_j(t) of the full filter bank."""
-    import diffrax
-
-    from jaxadapt import FilterBank
-
-    A = jnp.asarray(paper_scenario().design.A_m)
-    full, red = FilterBank(A, "full"), FilterBank(A, "reduced")
-    s = lambda t: jnp.stack([jnp.sin(1.3 * t), jnp.cos(0.4 * t) + t / 5, jnp.exp(-t)])  # noqa: E731
-
-    def solve(bank):
-        term = diffrax.ODETerm(lambda t, F, args: bank.derivative(F, s(t)))
-        sol = diffrax.diffeqsolve(
-            term, diffrax.Dopri8(), 0.0, 4.0, 1e-3, bank.init(3), saveat=diffrax.SaveAt(ts=jnp.linspace(0, 4, 9)),
-            stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-14), max_steps=100_000,
-        )
-        return jax.vmap(bank.matrices)(sol.ys)
-
+    red, full = reduced_against_full(paper_scenario().design.A_m, 4.0)
     # integrator accuracy at rtol 1e-12 over 4 s; a wrong coefficient gives O(1) errors
-    np.testing.assert_allclose(solve(red), solve(full), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(red, full, rtol=1e-9, atol=1e-9)

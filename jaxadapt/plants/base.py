@@ -176,7 +176,7 @@ def _unit(unit: str) -> str:
 
 
 def _tex(name: str, idx: tuple) -> str:
-    """"L1" -> "$L_{1}$", ("G", (0, 1)) -> "$G_{12}$"."""
+    """ "L1" -> "$L_{1}$", ("G", (0, 1)) -> "$G_{12}$"."""
     stem = name.rstrip("0123456789")
     sub = name[len(stem) :] + "".join(str(i + 1) for i in idx)
     return f"${stem}_{{{sub}}}$" if sub else f"${stem}$"

@@ -86,11 +86,16 @@ class ThreeLinkArm(AbstractArm):
         A11, A12, A13 = d * f - e * e, c * e - b * f, b * e - c * d
         A22, A23, A33 = a * f - c * c, b * c - a * e, a * d - b * b
         det = a * A11 + b * A12 + c * A13
-        acc = jnp.stack([
-            A11 * r[0] + A12 * r[1] + A13 * r[2],
-            A12 * r[0] + A22 * r[1] + A23 * r[2],
-            A13 * r[0] + A23 * r[1] + A33 * r[2],
-        ]) / det
+        acc = (
+            jnp.stack(
+                [
+                    A11 * r[0] + A12 * r[1] + A13 * r[2],
+                    A12 * r[0] + A22 * r[1] + A23 * r[2],
+                    A13 * r[0] + A23 * r[1] + A33 * r[2],
+                ]
+            )
+            / det
+        )
         return jnp.concatenate([p, acc])
 
     def energy(self, state: Float[Array, " 6"]) -> Scalar:

@@ -27,6 +27,7 @@ def labels(spec: SweepSpec) -> dict[str, str]:
     """Sampled column -> axis label."""
     return {**plant_columns(spec), **DEVIATION_LABELS}
 
+
 #: labels of the estimates' deviations; the plant's own columns bring theirs (store.plant_columns)
 DEVIATION_LABELS = {
     "dB_hat0": r"$\|\hat B(0) - \hat B_{nom}\| / \|\hat B_{nom}\|$",
@@ -67,9 +68,14 @@ def basin(spec: SweepSpec, rows: dict, path) -> bool:
             t = np.where(rows["settled"][m], rows["settling_time"][m], np.nan)[order].reshape(n1, n2)
             d1, d2 = (hi1 - lo1) / max(n1 - 1, 1), (hi2 - lo2) / max(n2 - 1, 1)
             im = ax.imshow(
-                t.T, origin="lower", extent=(lo1 - d1 / 2, hi1 + d1 / 2, lo2 - d2 / 2, hi2 + d2 / 2),
-                vmin=0, vmax=vmax, cmap=cmap, aspect="auto",
-            )  # fmt: skip
+                t.T,
+                origin="lower",
+                extent=(lo1 - d1 / 2, hi1 + d1 / 2, lo2 - d2 / 2, hi2 + d2 / 2),
+                vmin=0,
+                vmax=vmax,
+                cmap=cmap,
+                aspect="auto",
+            )
             (c1, l1), (c2, l2) = list(plant_columns(spec).items())[:2]
             q1, q2 = rows[c1][m], rows[c2][m]
             div = rows["status"][m] == "diverged"
@@ -101,8 +107,9 @@ def histograms(spec: SweepSpec, rows: dict, path) -> bool:
         if len(spec.cases) * len(spec.controllers) <= 4:
             groups = [
                 (f"{c.title}, {k}" if len(spec.cases) > 1 else k, m, STYLE[k]["color"], ["-", "--"][i % 2])
-                for i, c in enumerate(spec.cases) for k, m in ((k, m) for cc, k, m in _units(spec, rows) if cc is c)
-            ]  # fmt: skip
+                for i, c in enumerate(spec.cases)
+                for k, m in ((k, m) for cc, k, m in _units(spec, rows) if cc is c)
+            ]
         else:  # many cases: pooled per controller (summary.json has each case's quantiles)
             groups = [(f"{k}, all cases", rows["controller"] == k, STYLE[k]["color"], "-") for k in spec.controllers]
         for label_, m, color, ls in groups:
@@ -181,7 +188,9 @@ def success_vs_parameters(spec: SweepSpec, rows: dict, path) -> bool:
     for ax in list(axes.flat)[len(keys) :]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
-    fig.suptitle(f"{spec.title}: success rate against each sampled value (equal-count bins, 95 % Wilson bars)", fontsize=9)
+    fig.suptitle(
+        f"{spec.title}: success rate against each sampled value (equal-count bins, 95 % Wilson bars)", fontsize=9
+    )
     _save(fig, path)
     return True
 
@@ -200,8 +209,16 @@ def success_by_case(spec: SweepSpec, rows: dict, path) -> bool:
             xs.append(i + (j - (len(spec.controllers) - 1) / 2) * width)
             rs.append(k / n)
             es.append((k / n - lo, hi - k / n))
-        ax.bar(xs, rs, width, yerr=np.clip(np.array(es).T, 0, None), capsize=3, color=STYLE[controller]["color"], alpha=0.8,
-               label=controller)  # fmt: skip
+        ax.bar(
+            xs,
+            rs,
+            width,
+            yerr=np.clip(np.array(es).T, 0, None),
+            capsize=3,
+            color=STYLE[controller]["color"],
+            alpha=0.8,
+            label=controller,
+        )
     ax.set_xticks(range(len(spec.cases)), [c.title for c in spec.cases], rotation=20, ha="right", fontsize=8)
     ax.set(ylabel="success rate", ylim=(0, 1.05), title=f"{spec.title}: success rate (95 % Wilson interval)")
     ax.legend(fontsize=8)

@@ -78,17 +78,21 @@ def summarise(spec: SweepSpec, rows: dict) -> dict:
         in_case = rows["case"] == case.name
         for controller in spec.controllers:
             mask = in_case & (rows["controller"] == controller)
-            groups.append({"case": case.name, "title": case.title, "controller": controller, **unit_summary(rows, mask)})
+            groups.append(
+                {"case": case.name, "title": case.title, "controller": controller, **unit_summary(rows, mask)}
+            )
         if {"adaptive", "frozen"} <= set(spec.controllers):
             a = rows["settled"][in_case & (rows["controller"] == "adaptive")]
             f = rows["settled"][in_case & (rows["controller"] == "frozen")]
-            paired.append({
-                "case": case.name,
-                "both": int((a & f).sum()),
-                "adaptive_only": int((a & ~f).sum()),
-                "frozen_only": int((~a & f).sum()),
-                "neither": int((~a & ~f).sum()),
-            })  # fmt: skip
+            paired.append(
+                {
+                    "case": case.name,
+                    "both": int((a & f).sum()),
+                    "adaptive_only": int((a & ~f).sum()),
+                    "frozen_only": int((~a & f).sum()),
+                    "neither": int((~a & ~f).sum()),
+                }
+            )
     return {
         "sweep": spec.name,
         "title": spec.title,

@@ -30,11 +30,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from ..assemble import Design, Initial, initial_state, make_loop
 from ..design import plant_truth
 from ..engine import finish_batch, plant_axes, simulate_batch
 from ..metrics import summarise_trace, summary_reducer, trace_fn
 from ..scenario import Scenario
-from ..setup import Design, Initial, initial_state, make_loop
 from ..simulate import Integrator, save_times, simulate
 from ..unroll import _Constants
 from .samplers import draw_batch
@@ -69,8 +69,13 @@ def _draw(sampler, plant, initial, nominal, A, C, indices, *, seed: int, at_rest
     (and the base arm's parameters are traced, never staged constants)."""
     base = Scenario(
         config={"observer": {"x_hat_init": "at_rest" if at_rest else None}},
-        plant=plant, design=None, initial=initial, integrator=None, ts=None, nominal=nominal,
-    )  # fmt: skip
+        plant=plant,
+        design=None,
+        initial=initial,
+        integrator=None,
+        ts=None,
+        nominal=nominal,
+    )
     s = draw_batch(sampler, base, seed, indices)
     truth = jax.vmap(lambda p: plant_truth(p, A, C)[:2])(s.plant)
     dev = jax.vmap(
@@ -88,9 +93,7 @@ def rollout_row(plant, initial: Initial, truth, design: Design, ts, integrator: 
 
 @functools.cache
 def _program(integrator: Integrator, mesh: Mesh):
-    local = jax.vmap(
-        lambda p, i, t, d, ts: rollout_row(p, i, t, d, ts, integrator), in_axes=(0, 0, 0, None, None)
-    )
+    local = jax.vmap(lambda p, i, t, d, ts: rollout_row(p, i, t, d, ts, integrator), in_axes=(0, 0, 0, None, None))
     batch, rep = PartitionSpec(AXIS), PartitionSpec()
     # check_vma=False: diffrax's while loops start from unvarying carries, which the
     # varying-manual-axes check rejects although every member is independent
@@ -109,8 +112,18 @@ def _engine_program(integrator: Integrator, mesh: Mesh, lanes: int, ts: tuple, c
     def local(plants, initials, truth, count):
         loop = eqx.tree_at(lambda lp: lp.plant, template, plants)
         state0 = jax.vmap(lambda i: initial_state(template, i))(initials)
-        r = simulate_batch(loop, state0, float(ts[-1]), integrator, t0=float(ts[0]), loop_axes=axes, lanes=lanes,
-                           reducer=reducer, ts=ts, count=count[0])  # fmt: skip
+        r = simulate_batch(
+            loop,
+            state0,
+            float(ts[-1]),
+            integrator,
+            t0=float(ts[0]),
+            loop_axes=axes,
+            lanes=lanes,
+            reducer=reducer,
+            ts=ts,
+            count=count[0],
+        )
         return finish_batch(loop, r, reducer, ts, loop_axes=axes, truth=truth, lanes=lanes)._asdict()
 
     batch = PartitionSpec(AXIS)
@@ -195,7 +208,9 @@ class Runner:
         blocks = []
         for start in range(0, len(padded), self.block):
             part = jax.tree_util.tree_map(lambda x: x[start : start + self.block], drawn)
-            blocks.append(program(*self._place((part.plant, part.initial, part.truth)), design, ts))  # dispatched, not waited on
+            blocks.append(
+                program(*self._place((part.plant, part.initial, part.truth)), design, ts)
+            )  # dispatched, not waited on
         results = []
         for b, out in enumerate(blocks):
             results.append(_to_host(out))
@@ -214,8 +229,9 @@ class Runner:
         ts = np.asarray(sc.ts)
         template = make_loop(jax.tree_util.tree_map(np.ones_like, sc.plant), design)
         reducer = summary_reducer(design, ts)
-        return _engine_program(sc.integrator, self.mesh, self.spec.lanes, tuple(ts.tolist()),
-                               _Constants((template, reducer)))  # fmt: skip
+        return _engine_program(
+            sc.integrator, self.mesh, self.spec.lanes, tuple(ts.tolist()), _Constants((template, reducer))
+        )
 
     def _engine_chunk(self, case: Case, controller: str, indices, on_block) -> dict:
         indices = np.asarray(indices)
@@ -227,8 +243,9 @@ class Runner:
             part = np.arange(start, min(start + d * q, len(indices)))
             pieces = np.array_split(part, d)  # even over the devices
             counts = np.array([len(p) for p in pieces], np.int32)
-            take = np.concatenate([np.concatenate([p, np.repeat(p[-1:] if len(p) else part[-1:], q - len(p))])
-                                   for p in pieces])  # fmt: skip
+            take = np.concatenate(
+                [np.concatenate([p, np.repeat(p[-1:] if len(p) else part[-1:], q - len(p))]) for p in pieces]
+            )
             block = jax.tree_util.tree_map(lambda x: x[take], (drawn.plant, drawn.initial, drawn.truth))
             out = _to_host(program(*self._place((*block, counts))))
             keep = np.concatenate([d_ * q + np.arange(c) for d_, c in enumerate(counts)])
@@ -272,9 +289,14 @@ def run_sweep(
     todo = [c for c in store.chunks() if not store.has_chunk(c[0].name, c[1], c[2])]
     done = spec.total - sum(stop - start for *_, start, stop in todo)
     bar = tqdm(
-        total=spec.total, initial=done, unit="rollout", desc=spec.name, disable=not (progress and writer),
-        dynamic_ncols=True, smoothing=0.1,
-    )  # fmt: skip
+        total=spec.total,
+        initial=done,
+        unit="rollout",
+        desc=spec.name,
+        disable=not (progress and writer),
+        dynamic_ncols=True,
+        smoothing=0.1,
+    )
     try:
         for case, controller, k, start, stop in todo:
             bar.set_postfix_str(f"{case.name}/{controller} chunk {k}", refresh=False)
@@ -285,7 +307,9 @@ def run_sweep(
     if spec.trajectories:
         for case, controller in spec.units():
             if not store.trajectory_path(case.name, controller).exists():
-                store.write_trajectories(case.name, controller, runner.trajectories(case, controller, spec.trajectories))
+                store.write_trajectories(
+                    case.name, controller, runner.trajectories(case, controller, spec.trajectories)
+                )
     if not writer:  # multi-host: process 0 holds every row (all-gathered) and writes the outputs
         return {}
     rows = store.rows()

@@ -14,9 +14,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._types import Array, Float
+from ..assemble import Initial, perturb_estimates
 from ..plants import AbstractPlant
 from ..scenario import Scenario
-from ..setup import Initial, perturb_estimates
 
 
 class Sampler(eqx.Module):

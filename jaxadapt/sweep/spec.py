@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import limits
+from ..errors import SweepFileError, raises
 from ..scenario import MAX_STEPS_LIMIT, SEED_LIMIT, Scenario, ScenarioError, _choice, from_dict, read_toml, to_toml
 from ..scenario import SCHEMA as SCENARIO_SCHEMA
 from ..scenario import number as _number
@@ -140,6 +141,7 @@ def sha256(path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+@raises(SweepFileError)
 def load_spec(path) -> SweepSpec:
     """Read and validate a sweep file."""
     path = Path(path)
@@ -152,7 +154,7 @@ def angle(value, where) -> float:
     if isinstance(value, str):
         m = _ANGLE.match(value)
         if not m:
-            raise ScenarioError(f"{where}: cannot read {value!r} as an angle (a number or e.g. \"-pi/3\")")
+            raise ScenarioError(f'{where}: cannot read {value!r} as an angle (a number or e.g. "-pi/3")')
         sign, factor, denom = m.groups()
         x = (float(factor) if factor else 1.0) * math.pi / (float(denom) if denom else 1.0)
         if denom is not None and float(denom) == 0:
@@ -201,7 +203,12 @@ def _sample_settings(raw: dict, where: str, scenario: Scenario) -> tuple[dict, S
     kind = get("q0")
     if kind not in Q0_KINDS:
         raise ScenarioError(f"{f('q0')}: must be one of {list(Q0_KINDS)}, got {kind!r}")
-    needs = {"base": (), "uniform": ("q0_low", "q0_high"), "grid": ("q0_low", "q0_high", "q0_num"), "points": ("q0_points",)}
+    needs = {
+        "base": (),
+        "uniform": ("q0_low", "q0_high"),
+        "grid": ("q0_low", "q0_high", "q0_num"),
+        "points": ("q0_points",),
+    }
     for key in ("q0_low", "q0_high", "q0_num", "q0_points"):
         if key in raw and key not in needs[kind]:
             raise ScenarioError(f"{f(key)}: not used by q0 = {kind!r} (it uses {', '.join(needs[kind]) or 'no keys'})")
@@ -221,13 +228,15 @@ def _sample_settings(raw: dict, where: str, scenario: Scenario) -> tuple[dict, S
         num = [num] * d if isinstance(num, int) and not isinstance(num, bool) else num
         if not isinstance(num, list | tuple) or len(num) != d:
             axes = ", ".join(f"{stem}{i + 1}" for i in range(d))
-            raise ScenarioError(f"{f('q0_num')}: expected an integer or {'two' if d == 2 else d} (points along {axes}), "
-                                f"got {num!r}")
+            raise ScenarioError(
+                f"{f('q0_num')}: expected an integer or {'two' if d == 2 else d} (points along {axes}), got {num!r}"
+            )
         num = [_number(v, f"{f('q0_num')}[{i}]", integer=True) for i, v in enumerate(num)]
         for i, v in enumerate(num):
             if v <= 0:
-                raise ScenarioError(f"{f('q0_num')}[{i}]: empty grid, need at least one point along {stem}{i + 1}, "
-                                    f"got {v}")
+                raise ScenarioError(
+                    f"{f('q0_num')}[{i}]: empty grid, need at least one point along {stem}{i + 1}, got {v}"
+                )
             if v == 1 and low[i] != high[i]:
                 raise ScenarioError(f"{f('q0_num')}[{i}]: one point along {stem}{i + 1} needs q0_low = q0_high")
         if math.prod(num) > MAX_GRID:
@@ -298,8 +307,10 @@ def _build_scenario(raw: dict, where: str, steps_per_second: float) -> tuple[Sce
         if isinstance(t1, int | float) and not isinstance(t1, bool) and math.isfinite(t1) and t1 > 0:
             steps = steps_per_second * t1
             if not steps < MAX_STEPS_LIMIT:
-                raise ScenarioError(f"{where} [simulation] t1: {t1!r} s at [sweep] steps_per_second = "
-                                    f"{steps_per_second:g} is {steps:.3g} steps, more than max_steps allows")
+                raise ScenarioError(
+                    f"{where} [simulation] t1: {t1!r} s at [sweep] steps_per_second = "
+                    f"{steps_per_second:g} is {steps:.3g} steps, more than max_steps allows"
+                )
             sim["max_steps"] = max(1000, int(math.ceil(steps)))
     try:
         scenario = from_dict(raw)
@@ -308,6 +319,7 @@ def _build_scenario(raw: dict, where: str, steps_per_second: float) -> tuple[Sce
     return scenario, raw
 
 
+@raises(SweepFileError)
 def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> SweepSpec:
     """Validate a sweep given as nested dicts (the parsed TOML); `base_dir` resolves `base`."""
     base_dir = Path(base_dir)
@@ -344,7 +356,9 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
         or any(c not in CONTROLLERS for c in controllers)
         or len(set(controllers)) != len(controllers)
     ):
-        raise ScenarioError(f"[sweep] controllers: expected distinct names from {list(CONTROLLERS)}, got {controllers!r}")
+        raise ScenarioError(
+            f"[sweep] controllers: expected distinct names from {list(CONTROLLERS)}, got {controllers!r}"
+        )
     n_given = None
     if get("n") is not None:
         n_given = _number(get("n"), "[sweep] n", positive=True, integer=True)
@@ -368,8 +382,10 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
         swhere_sc = "[scenario]" if "scenario" not in craw else f"[cases.{cname}.scenario] (merged with [scenario])"
         scenario, merged = _build_scenario(merged, swhere_sc, steps_per_second)
         if cases and _layout(cases[0].scenario) != _layout(scenario):
-            raise ScenarioError(f"{swhere_sc} [plant] kind: every case of a sweep needs the same plant kind and sizes "
-                                f"(one table), got {_layout(scenario)} and {_layout(cases[0].scenario)}")
+            raise ScenarioError(
+                f"{swhere_sc} [plant] kind: every case of a sweep needs the same plant kind and sizes "
+                f"(one table), got {_layout(scenario)} and {_layout(cases[0].scenario)}"
+            )
         settings, sampler, count = _sample_settings(_merge(sample_raw, craw.get("sample", {})), swhere, scenario)
         if count is not None:
             if n_given is not None and n_given != count:
@@ -422,8 +438,11 @@ def check_sweep_memory(spec: SweepSpec, devices: int) -> None:
         if spec.trajectories:
             count = limits.save_count(t1, spec.trajectory_dt, "[sweep] trajectory_dt")
             kept = min(spec.trajectories, case.n) * count
-            limits.check_memory(kept * per_time, f"the kept trajectories ({kept:,} rollout-times)",
-                                f"[sweep] trajectories, trajectory_dt (case {case.name})")
+            limits.check_memory(
+                kept * per_time,
+                f"the kept trajectories ({kept:,} rollout-times)",
+                f"[sweep] trajectories, trajectory_dt (case {case.name})",
+            )
 
 
 def controller_design(design, controller: str):
@@ -447,7 +466,9 @@ def sample_scenario_dict(case: Case, controller: str, sample) -> dict:
     plant = raw.setdefault("plant", {})
     for k, v in sample.plant.uncertain().items():
         plant[k] = np.asarray(v).tolist()
-    plant.update({k: np.asarray(v).tolist() for k, v in sample.plant.initial_values(np.asarray(sample.initial.plant)).items()})
+    plant.update(
+        {k: np.asarray(v).tolist() for k, v in sample.plant.initial_values(np.asarray(sample.initial.plant)).items()}
+    )
     obs = raw.setdefault("observer", {})
     ctl = raw.setdefault("controller", {})
     obs["B_hat_init"] = np.asarray(sample.initial.B_hat).tolist()

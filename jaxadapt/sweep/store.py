@@ -28,8 +28,8 @@ import jax
 import numpy as np
 
 from .. import __version__
+from ..errors import ResumeError
 from ..files import atomic_write, npz_bytes, remove_stale_temporaries, sha256_file, write_bytes
-from ..scenario import ScenarioError
 from ..simulate import STATUSES
 from .spec import SweepSpec
 
@@ -46,10 +46,23 @@ FIXED = ("case", "controller", "index", "seed")
 #: relative Frobenius deviations of the initial estimates from the case's base estimates
 DEVIATIONS = ("dB_hat0", "dG_hat0", "dK0")
 RESULTS = (
-    "status", "settled", "settling_time", "final_max_abs_y", "peak_abs_u", "int_y2", "int_u2", "max_norm_K",
-    "min_certificate_margin", "final_B_error", "final_G_error", "B_hat_settled", "G_hat_settled", "K_settled",
-    "t_final", "num_steps",
-)  # fmt: skip
+    "status",
+    "settled",
+    "settling_time",
+    "final_max_abs_y",
+    "peak_abs_u",
+    "int_y2",
+    "int_u2",
+    "max_norm_K",
+    "min_certificate_margin",
+    "final_B_error",
+    "final_G_error",
+    "B_hat_settled",
+    "G_hat_settled",
+    "K_settled",
+    "t_final",
+    "num_steps",
+)
 
 
 def plant_columns(spec: SweepSpec) -> dict[str, str]:
@@ -62,12 +75,9 @@ def columns(spec: SweepSpec) -> tuple[str, ...]:
     """The table's columns, in order."""
     return (*FIXED, *plant_columns(spec), *DEVIATIONS, *RESULTS)
 
+
 BOOLS = ("settled", "B_hat_settled", "G_hat_settled", "K_settled")
 INTS = ("index", "seed", "num_steps")
-
-
-class ResumeError(ScenarioError):
-    """The output folder holds a different sweep (or one not asked to be resumed)."""
 
 
 def manifest_for(spec: SweepSpec) -> dict:
@@ -128,8 +138,11 @@ class Store:
             self.manifest.setdefault("sha256", {})
             self._verify()
         else:
-            self.manifest = {**want, "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-                             "sha256": {}}
+            self.manifest = {
+                **want,
+                "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+                "sha256": {},
+            }
             if writer:
                 self.out.mkdir(parents=True, exist_ok=True)
                 _write_json(path, self.manifest)
@@ -237,7 +250,9 @@ class Store:
             with open(path, "rb") as fh, np.load(fh) as f:
                 return {key: f[key] for key in f.files}
         except Exception as e:
-            raise ResumeError(f"{path}: unreadable ({type(e).__name__}: {e}); rerun with --resume to recompute it") from None
+            raise ResumeError(
+                f"{path}: unreadable ({type(e).__name__}: {e}); rerun with --resume to recompute it"
+            ) from None
 
     def chunks(self):
         """(case, controller, k, start, stop) of every chunk, in table order."""

@@ -14,8 +14,17 @@ from .params import Tunable
 
 TUNED = "tuned.toml"
 #: what `jaxadapt tune` writes into its folder (checked before it starts)
-OUTPUT_FILES = ("checkpoint.npz", "checkpoint.prev.npz", "search.pkl", "search.prev.pkl", "history.csv", "loss.png",
-                TUNED, "validation.json", "validation.md")
+OUTPUT_FILES = (
+    "checkpoint.npz",
+    "checkpoint.prev.npz",
+    "search.pkl",
+    "search.prev.pkl",
+    "history.csv",
+    "loss.png",
+    TUNED,
+    "validation.json",
+    "validation.md",
+)
 
 
 def scenario_config(base_config: dict, tunable: Tunable) -> dict:
@@ -27,17 +36,26 @@ def scenario_config(base_config: dict, tunable: Tunable) -> dict:
     cfg["observer"]["G0"] = np.asarray(d.G0)
     cfg["observer"]["gamma"] = float(d.gamma_theta)
     c = cfg["controller"]
-    c.update(A_m=np.asarray(d.A_m), gamma=float(d.gamma_k), sigma0=float(d.sigma0), K0=float(d.K0),
-             Q=np.asarray(d.Q), mu=float(d.mu), K_init=np.asarray(tunable.initial_gain()))
+    c.update(
+        A_m=np.asarray(d.A_m),
+        gamma=float(d.gamma_k),
+        sigma0=float(d.sigma0),
+        K0=float(d.K0),
+        Q=np.asarray(d.Q),
+        mu=float(d.mu),
+        K_init=np.asarray(tunable.initial_gain()),
+    )
     return cfg
 
 
 def write_tuned(out: Path, problem, tunable: Tunable):
     """DIR/tuned.toml, checked by loading it back as a scenario."""
     cfg = scenario_config(problem.base.config, tunable)
-    header = (f"# Tuned by `jaxadapt tune {problem.path}` from the base scenario {problem.config['problem']['base']}.\n"
-              f"# Method: {problem.config['optimizer']['method']}. "
-              f"Trained leaves: {', '.join(problem.config['tunable']['train'])}.\n")
+    header = (
+        f"# Tuned by `jaxadapt tune {problem.path}` from the base scenario {problem.config['problem']['base']}.\n"
+        f"# Method: {problem.config['optimizer']['method']}. "
+        f"Trained leaves: {', '.join(problem.config['tunable']['train'])}.\n"
+    )
     path = out / TUNED
     atomic_write(path, lambda tmp: Path(tmp).write_text(header + to_toml(cfg)))
     return load(path)
@@ -68,8 +86,11 @@ def main(args) -> int:
     for w in problem.base.warnings:
         print(f"jaxadapt: warning: [problem] base: {w}", file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
-    print(f"tuning {problem.path}: {_plan(problem)}, {problem.config['objective']['t1']:g} s each; "
-          f"training {', '.join(problem.config['tunable']['train'])}", flush=True)
+    print(
+        f"tuning {problem.path}: {_plan(problem)}, {problem.config['objective']['t1']:g} s each; "
+        f"training {', '.join(problem.config['tunable']['train'])}",
+        flush=True,
+    )
     if method == "adam":
         result = train(problem, out, resume=args.resume)
         budget = gradient_budget(problem, result.history)
@@ -89,9 +110,12 @@ def main(args) -> int:
     report["warnings"] = {"base": list(problem.base.warnings), "tuned": list(tuned.warnings)}
     report["default_constants"] = constants(problem.tunable)
     report["tuned_constants"] = constants(result.tunable)
-    report["training"] = {"iterations": len(result.history),
-                          "first_loss": result.history[0]["loss"], "last_loss": result.history[-1]["loss"],
-                          "seconds": sum(r["seconds"] for r in result.history)}
+    report["training"] = {
+        "iterations": len(result.history),
+        "first_loss": result.history[0]["loss"],
+        "last_loss": result.history[-1]["loss"],
+        "seconds": sum(r["seconds"] for r in result.history),
+    }
     report["budget"] = budget
     write(report, out)
     print(markdown(report))

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import limits
+from ..errors import TuneFileError, raises
 from ..filters import REALISATIONS
 from ..regulator import SWITCHES
 from ..scenario import MAX_MAGNITUDE, MAX_STEPS_LIMIT, SEED_LIMIT, Scenario, ScenarioError, check_keys, load, read_toml
@@ -36,27 +37,69 @@ SCHEMA: dict[str, dict[str, Any]] = {
         "hurwitz_margin": MARGIN,
     },
     "batch": {
-        "size": 64, "seed": 1, "resample": True, "q0_low": None, "q0_high": None,
-        "perturb": 0.3, "spread_B_hat": 0.2, "spread_G_hat": 0.2, "spread_K": 0.2,
+        "size": 64,
+        "seed": 1,
+        "resample": True,
+        "q0_low": None,
+        "q0_high": None,
+        "perturb": 0.3,
+        "spread_B_hat": 0.2,
+        "spread_G_hat": 0.2,
+        "spread_K": 0.2,
     },
     "objective": {
-        "t1": 10.0, "save_dt": 0.05, "rho": 1e-4, "cvar_alpha": 0.0, "settle_weight": 1.0, "settle_tol": 0.05,
-        "settle_window": 0.2, "fall_weight": 10.0, "cost_cap": 10.0, "certificate_weight": 0.0, "saturation": "tanh",
-        "barrier_weight": 0.0, "barrier_angle": 1.0,
+        "t1": 10.0,
+        "save_dt": 0.05,
+        "rho": 1e-4,
+        "cvar_alpha": 0.0,
+        "settle_weight": 1.0,
+        "settle_tol": 0.05,
+        "settle_window": 0.2,
+        "fall_weight": 10.0,
+        "cost_cap": 10.0,
+        "certificate_weight": 0.0,
+        "saturation": "tanh",
+        "barrier_weight": 0.0,
+        "barrier_angle": 1.0,
     },
     "integrator": {
-        "solver": "rk4", "rtol": 1e-6, "atol": 1e-8, "dt": 0.01, "max_steps": 4000, "y_max": math.pi,
-        "state_max": 1e4, "realisation": "reduced", "batching": "vmap",
+        "solver": "rk4",
+        "rtol": 1e-6,
+        "atol": 1e-8,
+        "dt": 0.01,
+        "max_steps": 4000,
+        "y_max": math.pi,
+        "state_max": 1e4,
+        "realisation": "reduced",
+        "batching": "vmap",
     },
-    "optimizer": {"method": "adam", "iterations": 60, "learning_rate": 0.05, "schedule": "cosine", "warmup": 5,
-                  "clip_norm": 1.0},
+    "optimizer": {
+        "method": "adam",
+        "iterations": 60,
+        "learning_rate": 0.05,
+        "schedule": "cosine",
+        "warmup": 5,
+        "clip_norm": 1.0,
+    },
     "search": {
-        "budget": "rollouts", "rollouts": None, "seconds": None, "population": None, "batch_size": None, "sigma": 0.3,
+        "budget": "rollouts",
+        "rollouts": None,
+        "seconds": None,
+        "population": None,
+        "batch_size": None,
+        "sigma": 0.3,
         "seed": 0,
     },
     "validate": {
-        "size": 512, "seed": 1000, "t1": None, "switches": ["continuous", "hard"], "rtol": 1e-8, "atol": 1e-10,
-        "max_steps": 100_000, "chunk": 128, "cvar_alpha": 0.8,
+        "size": 512,
+        "seed": 1000,
+        "t1": None,
+        "switches": ["continuous", "hard"],
+        "rtol": 1e-8,
+        "atol": 1e-10,
+        "max_steps": 100_000,
+        "chunk": 128,
+        "cvar_alpha": 0.8,
     },
 }
 SCHEDULES = ("constant", "cosine")
@@ -114,12 +157,14 @@ def _choice(v, where, options):
     return v
 
 
+@raises(TuneFileError)
 def load_problem(path) -> Problem:
     path = Path(path)
     raw, text = read_toml(path)
     return from_dict(raw, path.parent, path=path, text=text)
 
 
+@raises(TuneFileError)
 def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     """Validate a tune file given as nested dicts; `base` is relative to `root`."""
     check_keys(raw, SCHEMA)
@@ -137,8 +182,9 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     except ScenarioError as e:
         raise ScenarioError(f"[problem] base: {e}") from None
     if base.nominal is None:
-        raise ScenarioError(f"[problem] base: tuning needs a plant with a nominal model (an arm), "
-                            f"not kind {base.plant.kind!r}")
+        raise ScenarioError(
+            f"[problem] base: tuning needs a plant with a nominal model (an arm), not kind {base.plant.kind!r}"
+        )
     try:
         check_output_matrix(base.design.C)
     except ValueError as e:
@@ -175,16 +221,23 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     # the gradient runs through the engine's lockstep integration: fixed steps, with
     # every saved time on the step grid (docs/tuning.md)
     ic["dt"] = _number(get("integrator", "dt"), "[integrator] dt", positive=True)
-    ic["max_steps"] = _number(get("integrator", "max_steps"), "[integrator] max_steps", positive=True, integer=True,
-                              below=MAX_STEPS_LIMIT)
+    ic["max_steps"] = _number(
+        get("integrator", "max_steps"), "[integrator] max_steps", positive=True, integer=True, below=MAX_STEPS_LIMIT
+    )
     ic["y_max"] = _number(get("integrator", "y_max"), "[integrator] y_max", positive=True)
     ic["state_max"] = _number(get("integrator", "state_max"), "[integrator] state_max", positive=True)
     ic["realisation"] = _choice(get("integrator", "realisation"), "[integrator] realisation", REALISATIONS)
     ic["batching"] = _choice(get("integrator", "batching"), "[integrator] batching", BATCHINGS)
     try:
-        tunable = tunable_from_scenario(base, poles["observer_poles"], poles["reference_poles"],
-                                        switch="continuous", realisation=ic["realisation"],
-                                        full=[x for x in train if x in FULL_LEAVES], margin=margin)
+        tunable = tunable_from_scenario(
+            base,
+            poles["observer_poles"],
+            poles["reference_poles"],
+            switch="continuous",
+            realisation=ic["realisation"],
+            full=[x for x in train if x in FULL_LEAVES],
+            margin=margin,
+        )
     except ValueError as e:
         raise ScenarioError(f"[tunable] {e}") from None
 
@@ -205,8 +258,15 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     for key in ("spread_B_hat", "spread_G_hat", "spread_K"):
         bc[key] = _number(get("batch", key), f"[batch] {key}", nonnegative=True)
     uncertain = tuple(f.name for f in base.plant.parameters if f.uncertain)
-    sampler = Sampler(q0_low=jnp.asarray(lo), q0_high=jnp.asarray(hi), perturb=bc["perturb"], perturb_keys=uncertain,
-                      spread_B_hat=bc["spread_B_hat"], spread_G_hat=bc["spread_G_hat"], spread_K=bc["spread_K"])
+    sampler = Sampler(
+        q0_low=jnp.asarray(lo),
+        q0_high=jnp.asarray(hi),
+        perturb=bc["perturb"],
+        perturb_keys=uncertain,
+        spread_B_hat=bc["spread_B_hat"],
+        spread_G_hat=bc["spread_G_hat"],
+        spread_K=bc["spread_K"],
+    )
 
     # ---- objective
     oc = cfg["objective"]
@@ -214,8 +274,9 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     oc["save_dt"] = _number(get("objective", "save_dt"), "[objective] save_dt", positive=True)
     per_save = oc["save_dt"] / ic["dt"]
     if abs(per_save - round(per_save)) > 1e-9 * per_save or round(per_save) < 1:
-        raise ScenarioError(f"[integrator] dt: must divide [objective] save_dt = {oc['save_dt']:g} into whole steps, "
-                            f"got {ic['dt']:g}")
+        raise ScenarioError(
+            f"[integrator] dt: must divide [objective] save_dt = {oc['save_dt']:g} into whole steps, got {ic['dt']:g}"
+        )
     if oc["save_dt"] > oc["t1"]:
         raise ScenarioError(f"[objective] save_dt: must not exceed t1 = {oc['t1']}")
     per_t1 = oc["t1"] / oc["save_dt"]
@@ -232,8 +293,10 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     oc["saturation"] = _choice(get("objective", "saturation"), "[objective] saturation", SATURATIONS)
     objective = Objective(**{k: oc[k] for k in oc if k not in ("t1", "save_dt")})
     if oc["certificate_weight"] == 0 and any(x in train for x in ("Q", "mu")):
-        raise ScenarioError("[tunable] train: Q and mu act only through the certificate term; "
-                            "set [objective] certificate_weight > 0 or do not train them")
+        raise ScenarioError(
+            "[tunable] train: Q and mu act only through the certificate term; "
+            "set [objective] certificate_weight > 0 or do not train them"
+        )
 
     # ---- optimizer
     pc = cfg["optimizer"]
@@ -260,19 +323,35 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     vc["switches"] = [_choice(s, "[validate] switches", SWITCHES) for s in switches]
     vc["rtol"] = _number(get("validate", "rtol"), "[validate] rtol", positive=True)
     vc["atol"] = _number(get("validate", "atol"), "[validate] atol", positive=True)
-    vc["max_steps"] = _number(get("validate", "max_steps"), "[validate] max_steps", positive=True, integer=True,
-                              below=MAX_STEPS_LIMIT)
+    vc["max_steps"] = _number(
+        get("validate", "max_steps"), "[validate] max_steps", positive=True, integer=True, below=MAX_STEPS_LIMIT
+    )
     vc["chunk"] = _number(get("validate", "chunk"), "[validate] chunk", positive=True, integer=True)
     vc["cvar_alpha"] = _number(get("validate", "cvar_alpha"), "[validate] cvar_alpha", nonnegative=True, below=1.0)
 
     check_tune_memory(cfg, base)
-    integrator = Integrator(solver=ic["solver"], rtol=ic["rtol"], atol=ic["atol"], dt=ic["dt"], batching=ic["batching"],
-                            max_steps=ic["max_steps"], y_max=ic["y_max"], state_max=ic["state_max"])
+    integrator = Integrator(
+        solver=ic["solver"],
+        rtol=ic["rtol"],
+        atol=ic["atol"],
+        dt=ic["dt"],
+        batching=ic["batching"],
+        max_steps=ic["max_steps"],
+        y_max=ic["y_max"],
+        state_max=ic["state_max"],
+    )
     base_text = resolved.read_text()
     fingerprint = hashlib.sha256(((text or repr(sorted(raw.items()))) + base_text).encode()).hexdigest()[:16]
     return Problem(
-        path=Path(path) if path else Path(root), config=cfg, fingerprint=fingerprint, base=base, tunable=tunable,
-        spec=spec, sampler=sampler, objective=objective, integrator=integrator,
+        path=Path(path) if path else Path(root),
+        config=cfg,
+        fingerprint=fingerprint,
+        base=base,
+        tunable=tunable,
+        spec=spec,
+        sampler=sampler,
+        objective=objective,
+        integrator=integrator,
         ts=save_times(oc["t1"], oc["save_dt"]),
     )
 
@@ -288,8 +367,11 @@ def _search(get, pc: dict, bc: dict, dimension: int) -> dict:
     size; the default batch size is [batch] size."""
     sc = {"budget": _choice(get("search", "budget"), "[search] budget", BUDGETS)}
     population = get("search", "population")
-    sc["population"] = (default_population(dimension) if population is None else
-                        _number(population, "[search] population", positive=True, integer=True))
+    sc["population"] = (
+        default_population(dimension)
+        if population is None
+        else _number(population, "[search] population", positive=True, integer=True)
+    )
     if pc["method"] == "cmaes" and sc["population"] < 2:
         raise ScenarioError(f"[search] population: CMA-ES needs at least 2, got {sc['population']}")
     size = get("search", "batch_size")
@@ -297,12 +379,16 @@ def _search(get, pc: dict, bc: dict, dimension: int) -> dict:
     sc["sigma"] = _number(get("search", "sigma"), "[search] sigma", positive=True)
     sc["seed"] = _number(get("search", "seed"), "[search] seed", nonnegative=True, integer=True, below=SEED_LIMIT)
     rollouts = get("search", "rollouts")
-    sc["rollouts"] = (pc["iterations"] * bc["size"] if rollouts is None else
-                      _number(rollouts, "[search] rollouts", positive=True, integer=True))
+    sc["rollouts"] = (
+        pc["iterations"] * bc["size"]
+        if rollouts is None
+        else _number(rollouts, "[search] rollouts", positive=True, integer=True)
+    )
     step = (sc["population"] + 1) * sc["batch_size"]
     if pc["method"] != "adam" and sc["budget"] == "rollouts" and sc["rollouts"] < step:
-        raise ScenarioError(f"[search] rollouts: {sc['rollouts']} is less than one step, (population + 1) x "
-                            f"batch_size = {step}")
+        raise ScenarioError(
+            f"[search] rollouts: {sc['rollouts']} is less than one step, (population + 1) x batch_size = {step}"
+        )
     seconds = get("search", "seconds")
     if sc["budget"] == "seconds" and seconds is None:
         raise ScenarioError('[search] seconds: required with budget = "seconds"')
@@ -332,8 +418,12 @@ def check_tune_memory(cfg: dict, base: Scenario) -> None:
     steps = int(round(oc["t1"] / ic["dt"]))
     per_step = state * (VMAP_RESIDUALS if ic["batching"] == "vmap" else 1)
     train_bytes = b["size"] * ((steps + count + 2) * per_step + 2 * count * trace) * limits.ITEM
-    limits.check_memory(train_bytes, f"a training batch ({b['size']} rollouts x {steps:,} steps of dt)",
-                        "[batch] size, [integrator] dt")
+    limits.check_memory(
+        train_bytes, f"a training batch ({b['size']} rollouts x {steps:,} steps of dt)", "[batch] size, [integrator] dt"
+    )
     count = limits.save_count(vc["t1"], oc["save_dt"], "[validate] t1, [objective] save_dt")
-    limits.check_memory(vc["chunk"] * count * trace * limits.ITEM * 2,
-                        f"a validation chunk ({vc['chunk']} rollouts x {count:,} save times)", "[validate] chunk, t1")
+    limits.check_memory(
+        vc["chunk"] * count * trace * limits.ITEM * 2,
+        f"a validation chunk ({vc['chunk']} rollouts x {count:,} save times)",
+        "[validate] chunk, t1",
+    )

@@ -90,8 +90,11 @@ class HurwitzFactors(eqx.Module):
 def diagonal_factors(poles, margin: float) -> HurwitzFactors:
     """The factors of the decoupled design with per-joint poles (joint i: poles[2i], poles[2i+1])."""
     poles = np.asarray(poles, dtype=float)
-    return HurwitzFactors(jnp.asarray(np.stack([inverse_margin_diagonal(poles[0::2], margin),
-                                                inverse_margin_diagonal(poles[1::2], margin)])))  # fmt: skip
+    return HurwitzFactors(
+        jnp.asarray(
+            np.stack([inverse_margin_diagonal(poles[0::2], margin), inverse_margin_diagonal(poles[1::2], margin)])
+        )
+    )
 
 
 def observer_blocks(A, C) -> tuple[np.ndarray, np.ndarray]:

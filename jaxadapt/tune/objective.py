@@ -40,10 +40,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._types import Array, Float, Int, Scalar
+from ..assemble import Design, Initial, initial_state, make_loop
 from ..design import Certificate
 from ..engine import AbstractReducer, finish_batch, plant_axes, simulate_batch, simulate_lockstep
 from ..metrics import certificate
-from ..setup import Design, Initial, initial_state, make_loop
 from ..simulate import OK, Integrator
 from ..sweep.samplers import Sampler, draw_batch
 from .params import Tunable
@@ -152,12 +152,16 @@ class CostReducer(AbstractReducer):
         z = y2 / o.settle_tol**2
         in_window = acc.count >= self.window_from
         return CostAccumulator(
-            count=acc.count + 1, t_prev=t, f_prev=f, c_prev=c, b_prev=b,
+            count=acc.count + 1,
+            t_prev=t,
+            f_prev=f,
+            c_prev=c,
+            b_prev=b,
             track=acc.track + half_dt * (f + acc.f_prev),
             certificate=acc.certificate + half_dt * (c + acc.c_prev),
             barrier=acc.barrier + half_dt * (b + acc.b_prev),
             settle=acc.settle + jnp.where(in_window, z / (1 + z), 0.0),
-        )  # fmt: skip
+        )
 
     def finish(self, loop, ts, acc: CostAccumulator, final, status, t_final, num_steps, truth=None) -> dict:
         """The parts of the cost: saved times after a fall count 1 in J_settle."""
@@ -168,9 +172,18 @@ class CostReducer(AbstractReducer):
         fall = jnp.where(status == OK, 0.0, (ts[-1] - t_final) / horizon)
         barrier = acc.barrier / horizon
         cost = o.saturate(acc.track + o.settle_weight * settle) + o.fall_weight * fall + o.barrier_weight * barrier
-        return {"cost": cost, "track": acc.track, "settle": settle, "fall": fall, "barrier": barrier,
-                "certificate": acc.certificate / horizon, "status": status, "t_final": t_final,
-                "final_max_abs_y": jnp.max(jnp.abs(loop.plant.output(final.plant))), "num_steps": num_steps}
+        return {
+            "cost": cost,
+            "track": acc.track,
+            "settle": settle,
+            "fall": fall,
+            "barrier": barrier,
+            "certificate": acc.certificate / horizon,
+            "status": status,
+            "t_final": t_final,
+            "final_max_abs_y": jnp.max(jnp.abs(loop.plant.output(final.plant))),
+            "num_steps": num_steps,
+        }
 
 
 def cost_reducer(design: Design, ts, objective: Objective) -> CostReducer:
@@ -192,8 +205,17 @@ def _rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reduce
     if integrator.dt is not None:
         r = simulate_lockstep(loop, state0, ts, integrator, reducer, loop_axes=axes, layout=integrator.batching)
     else:
-        r = simulate_batch(loop, state0, float(ts[-1]), integrator, t0=float(ts[0]), loop_axes=axes, lanes=lanes,
-                           reducer=reducer, ts=ts)  # fmt: skip
+        r = simulate_batch(
+            loop,
+            state0,
+            float(ts[-1]),
+            integrator,
+            t0=float(ts[0]),
+            loop_axes=axes,
+            lanes=lanes,
+            reducer=reducer,
+            ts=ts,
+        )
     return finish_batch(loop, r, reducer, ts, loop_axes=axes)
 
 

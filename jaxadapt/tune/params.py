@@ -31,8 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._types import Array, Float, Scalar
+from ..assemble import Design
 from ..design import arm_reference_model, matching_gain, place_observer_poles, spr_pair
-from ..setup import Design
 from .hurwitz import EPS as HURWITZ_EPS
 from .hurwitz import MARGIN, HurwitzFactors, diagonal_factors, full_observer_gain, full_reference_model, observer_blocks
 
@@ -186,9 +186,18 @@ class Tunable(eqx.Module):
         A_m, Q = self.A_m(), self.Q_value()
         s = self.scalars()
         return Design(
-            A=jnp.asarray(f.A), C=jnp.asarray(f.C), G0=self.G0(), gamma_theta=s["gamma_theta"], A_m=A_m, gamma_k=s["gamma_k"],
-            sigma0=s["sigma0"], K0=s["K0"], Q=Q, mu=self.mu_value(A_m, Q),
-            switch=f.switch if switch is None else switch, realisation=f.realisation,
+            A=jnp.asarray(f.A),
+            C=jnp.asarray(f.C),
+            G0=self.G0(),
+            gamma_theta=s["gamma_theta"],
+            A_m=A_m,
+            gamma_k=s["gamma_k"],
+            sigma0=s["sigma0"],
+            K0=s["K0"],
+            Q=Q,
+            mu=self.mu_value(A_m, Q),
+            switch=f.switch if switch is None else switch,
+            realisation=f.realisation,
         )
 
     def nominal_gain(self, A_m=None) -> Float[Array, "m n"]:
@@ -205,8 +214,15 @@ class Tunable(eqx.Module):
         return K if factor is None else K * factor
 
 
-def tunable_from_scenario(scenario, observer_poles, reference_poles, switch="continuous", realisation="reduced",
-                          full: Iterable[str] = (), margin: float = MARGIN):
+def tunable_from_scenario(
+    scenario,
+    observer_poles,
+    reference_poles,
+    switch="continuous",
+    realisation="reduced",
+    full: Iterable[str] = (),
+    margin: float = MARGIN,
+):
     """A `Tunable` whose design equals the scenario's (given the poles it was built from).
 
     `observer_poles` must reproduce the scenario's G0 and `reference_poles` its A_m
@@ -226,11 +242,18 @@ def tunable_from_scenario(scenario, observer_poles, reference_poles, switch="con
             raise ValueError(f"{name}: the base scenario's value {value} is not positive (the tuned map is positive)")
     cfg_K = np.asarray(scenario.initial.K)
     frame = Frame(
-        A_=d.A, C_=d.C, G_nominal=jnp.asarray(G_nom), B_nominal=jnp.asarray(B_nom), T=jnp.asarray(T),
-        observer_scale=jnp.asarray(np.abs(obs)), reference_scale=jnp.asarray(np.abs(ref)),
+        A_=d.A,
+        C_=d.C,
+        G_nominal=jnp.asarray(G_nom),
+        B_nominal=jnp.asarray(B_nom),
+        T=jnp.asarray(T),
+        observer_scale=jnp.asarray(np.abs(obs)),
+        reference_scale=jnp.asarray(np.abs(ref)),
         scalar_scale=jnp.asarray(list(scalars.values())),
         K_scale=jnp.asarray(0.1 * float(np.mean(np.abs(cfg_K))) if np.any(cfg_K) else 1.0),
-        switch=switch, realisation=realisation, margin=float(margin),
+        switch=switch,
+        realisation=realisation,
+        margin=float(margin),
     )
     P_sup = spr_pair(d.A_m, d.C, d.Q)[2]
     m, n = d.C.shape

@@ -245,9 +245,17 @@ def _step(state: dict, problem: Problem, evaluate: Evaluator) -> dict:
     seconds = time.perf_counter() - t0
     state["seconds"] += seconds
     state["step"] = k + 1
-    return {"iteration": k, "loss": held[0], **batch_summary(held[1]), "previous_loss": previous, "replaced": int(replaced),
-            "best_candidate_loss": results[j][0], "median_candidate_loss": float(np.median(losses)),
-            "rollouts": state["rollouts"], "seconds": seconds}  # fmt: skip
+    return {
+        "iteration": k,
+        "loss": held[0],
+        **batch_summary(held[1]),
+        "previous_loss": previous,
+        "replaced": int(replaced),
+        "best_candidate_loss": results[j][0],
+        "median_candidate_loss": float(np.median(losses)),
+        "rollouts": state["rollouts"],
+        "seconds": seconds,
+    }
 
 
 def search(problem: Problem, out, *, resume: bool = False, progress: bool = True, callback=None) -> SearchResult:
@@ -295,7 +303,11 @@ def _progress_bar(problem: Problem, state: dict):
     if steps is not None:
         return tqdm(total=steps, initial=state["step"], desc="search", unit="step", dynamic_ncols=True)
     return tqdm(
-        total=problem.config["search"]["seconds"], initial=state["seconds"], desc="search", unit="s", dynamic_ncols=True,
+        total=problem.config["search"]["seconds"],
+        initial=state["seconds"],
+        desc="search",
+        unit="s",
+        dynamic_ncols=True,
         bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s of evaluation [{elapsed}<{remaining}{postfix}]",
     )
 
@@ -303,11 +315,21 @@ def _progress_bar(problem: Problem, state: dict):
 def budget_report(problem: Problem, state: dict, compile_seconds: float, dimension: int) -> dict:
     """What a baseline spent: rollout evaluations, evaluation wall time, its compile."""
     sc = problem.config["search"]
-    return {"method": problem.config["optimizer"]["method"], "budget": sc["budget"], "rollouts": state["rollouts"],
-            "rollouts_budget": sc["rollouts"] if sc["budget"] == "rollouts" else None,
-            "seconds": state["seconds"], "seconds_budget": sc["seconds"], "compile_seconds": compile_seconds,
-            "steps": state["step"], "population": sc["population"], "sigma": sc["sigma"], "seed": sc["seed"],
-            "dimension": dimension, "batch_size": sc["batch_size"]}  # fmt: skip
+    return {
+        "method": problem.config["optimizer"]["method"],
+        "budget": sc["budget"],
+        "rollouts": state["rollouts"],
+        "rollouts_budget": sc["rollouts"] if sc["budget"] == "rollouts" else None,
+        "seconds": state["seconds"],
+        "seconds_budget": sc["seconds"],
+        "compile_seconds": compile_seconds,
+        "steps": state["step"],
+        "population": sc["population"],
+        "sigma": sc["sigma"],
+        "seed": sc["seed"],
+        "dimension": dimension,
+        "batch_size": sc["batch_size"],
+    }
 
 
 def gradient_budget(problem: Problem, history: list[dict]) -> dict:

@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..errors import CheckpointError
 from ..files import atomic_write, npz_bytes, rotate_write, set_aside
-from ..scenario import ScenarioError
 from .config import Problem
 from .objective import batch_loss, make_batch
 from .params import Tunable
@@ -64,8 +64,11 @@ def make_optimizer(learning_rate: float, schedule: str, warmup: int, iterations:
     give the same object (and the jitted update is not compiled again)."""
     if schedule == "cosine":
         lr = optax.warmup_cosine_decay_schedule(
-            0.0 if warmup else learning_rate, learning_rate, max(warmup, 1) if warmup else 1,
-            max(iterations, warmup + 1), end_value=0.05 * learning_rate,
+            0.0 if warmup else learning_rate,
+            learning_rate,
+            max(warmup, 1) if warmup else 1,
+            max(iterations, warmup + 1),
+            end_value=0.05 * learning_rate,
         )
     else:
         lr = optax.linear_schedule(0.0, learning_rate, warmup) if warmup else learning_rate
@@ -118,10 +121,6 @@ def batch_summary(parts: dict) -> dict:
     }
 
 
-class CheckpointError(ScenarioError):
-    """A tuning folder's checkpoint is refused (another problem, or not asked to resume)."""
-
-
 class _Damaged(Exception):
     pass
 
@@ -148,8 +147,10 @@ def check_fresh(out, resume: bool, method: str = "adam") -> None:
     theirs = (CHECKPOINT, PREVIOUS) if method != "adam" else (SEARCH_CHECKPOINT, SEARCH_PREVIOUS)
     clash = [name for name in found if name in theirs]
     if clash:
-        raise CheckpointError(f"{out} holds {clash[0]}, the checkpoint of another [optimizer] method than "
-                              f"{method!r}; choose another --out")
+        raise CheckpointError(
+            f"{out} holds {clash[0]}, the checkpoint of another [optimizer] method than "
+            f"{method!r}; choose another --out"
+        )
 
 
 def _save_checkpoint(out: Path, problem: Problem, iteration: int, params, opt_state, history: list[dict]):

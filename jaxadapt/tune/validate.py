@@ -19,11 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..assemble import initial_state, make_loop
 from ..engine import Joint, finish_batch, plant_axes, simulate_batch
 from ..files import atomic_write
 from ..metrics import summary_reducer
 from ..scenario import Scenario
-from ..setup import initial_state, make_loop
 from ..simulate import Integrator, save_times
 from ..sweep.samplers import draw_batch
 from .objective import Objective, aggregate, cost_reducer
@@ -50,15 +50,33 @@ def _rollouts(design, plants, initials, ts: tuple, integrator, objective, lanes:
     axes = plant_axes(loop)
     state0 = jax.vmap(lambda i: initial_state(loop, i))(initials)
     reducer = Joint((summary_reducer(design, ts), cost_reducer(design, ts, objective)))
-    r = simulate_batch(loop, state0, float(ts[-1]), integrator, t0=float(ts[0]), loop_axes=axes, lanes=lanes,
-                       reducer=reducer, ts=ts)  # fmt: skip
+    r = simulate_batch(
+        loop, state0, float(ts[-1]), integrator, t0=float(ts[0]), loop_axes=axes, lanes=lanes, reducer=reducer, ts=ts
+    )
     s, c = finish_batch(loop, r, reducer, ts, loop_axes=axes, lanes=lanes)
-    return {"status": s.status, "settled": s.settled, "settling_time": s.settling_time, "peak_abs_u": s.peak_abs_u,
-            "num_steps": s.num_steps, "J": c["cost"]}  # fmt: skip
+    return {
+        "status": s.status,
+        "settled": s.settled,
+        "settling_time": s.settling_time,
+        "peak_abs_u": s.peak_abs_u,
+        "num_steps": s.num_steps,
+        "J": c["cost"],
+    }
 
 
-def rollouts(scenario: Scenario, switch: str, realisation: str, sampler, seed: int, size: int, t1: float,
-             save_dt: float, integrator: Integrator, objective: Objective, chunk: int = 128) -> dict:
+def rollouts(
+    scenario: Scenario,
+    switch: str,
+    realisation: str,
+    sampler,
+    seed: int,
+    size: int,
+    t1: float,
+    save_dt: float,
+    integrator: Integrator,
+    objective: Objective,
+    chunk: int = 128,
+) -> dict:
     """Per-rollout numbers of `size` held-out rollouts of `scenario` (numpy)."""
     design = dataclasses.replace(scenario.design, switch=switch, realisation=realisation)
     ts = tuple(save_times(t1, save_dt).tolist())
@@ -66,8 +84,19 @@ def rollouts(scenario: Scenario, switch: str, realisation: str, sampler, seed: i
     for start in range(0, size, chunk):
         idx = jnp.arange(start, start + chunk)  # a full chunk always (one compile); cut below
         sample = draw_batch(sampler, scenario, seed, idx)
-        parts.append(jax.device_get(_rollouts(design, sample.plant, sample.initial, ts, integrator, objective,
-                                              LANES if chunk % LANES == 0 else chunk)))  # fmt: skip
+        parts.append(
+            jax.device_get(
+                _rollouts(
+                    design,
+                    sample.plant,
+                    sample.initial,
+                    ts,
+                    integrator,
+                    objective,
+                    LANES if chunk % LANES == 0 else chunk,
+                )
+            )
+        )
     return {k: np.concatenate([p[k] for p in parts])[:size] for k in parts[0]}
 
 
@@ -102,20 +131,46 @@ def validate(problem, tuned: Scenario, progress=print) -> dict:
     """Default (the base scenario) against `tuned` on the held-out batch."""
     vc, oc = problem.config["validate"], problem.config["objective"]
     alpha = vc["cvar_alpha"]
-    report = {"held_out": {k: vc[k] for k in ("size", "seed", "t1", "switches", "rtol", "atol")},
-              "batch": problem.config["batch"], "cvar_alpha": alpha, "rows": {}, "paired": {}}
+    report = {
+        "held_out": {k: vc[k] for k in ("size", "seed", "t1", "switches", "rtol", "atol")},
+        "batch": problem.config["batch"],
+        "cvar_alpha": alpha,
+        "rows": {},
+        "paired": {},
+    }
     for switch in vc["switches"]:
         raw = {}
         for name, sc in (("default", problem.base), ("tuned", tuned)):
-            integ = Integrator(solver="tsit5", rtol=vc["rtol"], atol=vc["atol"], max_steps=vc["max_steps"],
-                               y_max=sc.integrator.y_max, state_max=sc.integrator.state_max)
+            integ = Integrator(
+                solver="tsit5",
+                rtol=vc["rtol"],
+                atol=vc["atol"],
+                max_steps=vc["max_steps"],
+                y_max=sc.integrator.y_max,
+                state_max=sc.integrator.state_max,
+            )
             progress(f"validate: {name} constants, {switch} switch, {vc['size']} held-out rollouts ...")
-            raw[name] = rollouts(sc, switch, problem.config["integrator"]["realisation"], problem.sampler,
-                                 vc["seed"], vc["size"], vc["t1"], oc["save_dt"], integ, problem.objective, vc["chunk"])
+            raw[name] = rollouts(
+                sc,
+                switch,
+                problem.config["integrator"]["realisation"],
+                problem.sampler,
+                vc["seed"],
+                vc["size"],
+                vc["t1"],
+                oc["save_dt"],
+                integ,
+                problem.objective,
+                vc["chunk"],
+            )
             report["rows"][f"{name}/{switch}"] = summarise(raw[name], alpha)
         d, t = raw["default"]["settled"], raw["tuned"]["settled"]
-        report["paired"][switch] = {"only_tuned_settles": int(np.sum(t & ~d)), "only_default_settles": int(np.sum(d & ~t)),
-                                    "both": int(np.sum(t & d)), "neither": int(np.sum(~t & ~d))}
+        report["paired"][switch] = {
+            "only_tuned_settles": int(np.sum(t & ~d)),
+            "only_default_settles": int(np.sum(d & ~t)),
+            "both": int(np.sum(t & d)),
+            "neither": int(np.sum(~t & ~d)),
+        }
     return report
 
 
@@ -147,14 +202,18 @@ def markdown(report: dict) -> str:
         lines += ["", _budget_line(report["budget"])]
     lines += ["", "Paired (same rollout index, same draw):", ""]
     for switch, p in report["paired"].items():
-        lines.append(f"- {switch}: only tuned settles {p['only_tuned_settles']}, only default settles "
-                     f"{p['only_default_settles']}, both {p['both']}, neither {p['neither']}")
+        lines.append(
+            f"- {switch}: only tuned settles {p['only_tuned_settles']}, only default settles "
+            f"{p['only_default_settles']}, both {p['both']}, neither {p['neither']}"
+        )
     return "\n".join(lines) + "\n"
 
 
 def _budget_line(b: dict) -> str:
     """What the tuning spent (`search.budget_report`, `search.gradient_budget`)."""
-    line = f"Tuned by {b['method']}: {b['rollouts']:,} rollout evaluations in {b['steps']} steps, {_fmt(b['seconds'])} s"
+    line = (
+        f"Tuned by {b['method']}: {b['rollouts']:,} rollout evaluations in {b['steps']} steps, {_fmt(b['seconds'])} s"
+    )
     if b["compile_seconds"] is not None:
         line += f" (and {_fmt(b['compile_seconds'])} s to compile)"
     return line + "."

@@ -38,7 +38,7 @@ class Design(eqx.Module):
         n, m = self.A.shape[-1], self.C.shape[-2]
         shapes = {"A": (n, n), "C": (m, n), "G0": (n, m), "A_m": (n, n), "Q": (n, n)}
         for name, shape in shapes.items():
-            if getattr(self, name).shape[-len(shape):] != shape:
+            if getattr(self, name).shape[-len(shape) :] != shape:
                 raise ValueError(f"Design.{name} must have shape {shape}, got {getattr(self, name).shape}")
         for name in ("A0", "A_m"):
             parts = (self.A, self.G0, self.C) if name == "A0" else (self.A_m,)
