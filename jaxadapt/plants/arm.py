@@ -19,6 +19,7 @@ class AbstractArm(AbstractPlant):
     start: ClassVar[str] = "q0"
     coordinate: ClassVar[str] = "q"
     output_unit: ClassVar[str] = "rad"
+    input_unit: ClassVar[str] = "N m"
     y_max: ClassVar[float] = float(np.pi)
 
     @property

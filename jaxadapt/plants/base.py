@@ -50,7 +50,8 @@ class AbstractPlant(eqx.Module):
     - `initial`: the [plant] keys of the initial state (`initial_state` builds it);
     - `start`: the key of `initial` that a sweep samples (its `[sample] q0` settings),
       and `coordinate`, the stem of its table columns (`q` gives `q1_0, q2_0, ...`);
-    - `output_unit` (for plots) and `y_max` (the default divergence bound on |y|);
+    - `output_unit`, `input_unit` (reports, plots) and `y_max` (the default divergence
+      bound on |y|);
     - `size`: (n, m) when fixed by the plant, or None when set by the file.
     """
 
@@ -60,6 +61,7 @@ class AbstractPlant(eqx.Module):
     start: ClassVar[str]
     coordinate: ClassVar[str]
     output_unit: ClassVar[str] = ""
+    input_unit: ClassVar[str] = ""
     y_max: ClassVar[float] = 1e3
     size: ClassVar[tuple[int, int] | None] = None
 

@@ -35,7 +35,7 @@ def main(args) -> int:
     )
     summary = run_sweep(spec, args.out, resume=bool(getattr(args, "resume", False)), devices=devices)
     for group in summary["groups"]:
-        print("  " + headline(group))
+        print("  " + headline(group, summary["units"]["u"]))
     out = Path(args.out)
     print(f"wrote {out / 'rollouts.csv'}, {out / 'summary.json'} and {out / 'plots'}/")
     return 0

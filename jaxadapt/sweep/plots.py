@@ -93,10 +93,11 @@ def basin(spec: SweepSpec, rows: dict, path) -> bool:
 
 
 def histograms(spec: SweepSpec, rows: dict, path) -> bool:
+    unit = spec.cases[0].scenario.plant.input_unit
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for key, ax, label in (
         ("settling_time", axes[0], "settling time (s)"),
-        ("peak_abs_u", axes[1], "peak |u| (N m)"),
+        ("peak_abs_u", axes[1], f"peak |u| ({unit})" if unit else "peak |u|"),
     ):
         ok = rows["settled"]
         x_all = rows[key][ok]

@@ -1,7 +1,7 @@
 """A sweep's table reduced to headline numbers: DIR/summary.json.
 
 Per (case, controller): counts by status, the success rate (success = the
-rollout finished with status "ok" and max|q| stayed below 0.01 rad from some
+rollout finished with status "ok" and max|y| stayed below 0.01 from some
 saved time to the horizon) with its 95 % Wilson score interval, quantiles of
 the settling time and of the peak torque over the successful rollouts, and how
 often Theorem 3's certificate held along the whole rollout. With both
@@ -59,7 +59,7 @@ def unit_summary(rows: dict, mask) -> dict:
         "success_rate": k / n if n else None,
         "success_wilson95": [lo, hi],
         "settling_time_s": quantiles(rows["settling_time"][mask][s]),
-        "peak_abs_u_Nm": quantiles(rows["peak_abs_u"][mask][s]),
+        "peak_abs_u": quantiles(rows["peak_abs_u"][mask][s]),
         "int_u2": quantiles(rows["int_u2"][mask][s]),
         "max_norm_K": quantiles(rows["max_norm_K"][mask][s]),
         "certificate_held": int((rows["min_certificate_margin"][mask] > 0).sum()),
@@ -73,6 +73,8 @@ def unit_summary(rows: dict, mask) -> dict:
 
 def summarise(spec: SweepSpec, rows: dict) -> dict:
     """summary.json's content."""
+    plant = spec.cases[0].scenario.plant
+    y_unit, u_unit = plant.output_unit, plant.input_unit
     groups, paired = [], []
     for case in spec.cases:
         in_case = rows["case"] == case.name
@@ -98,7 +100,8 @@ def summarise(spec: SweepSpec, rows: dict) -> dict:
         "title": spec.title,
         "seed": spec.seed,
         "rollouts": int(len(rows["index"])),
-        "success": "status ok and max|q| < 0.01 rad from the settling time to the horizon",
+        "success": f"status ok and max|y| < 0.01{_unit(y_unit)} from the settling time to the horizon",
+        "units": {"y": y_unit, "u": u_unit},
         "groups": groups,
         "paired": paired,
         # valid but questionable settings of each case's scenario (e.g. K0 <= ||k*||), also printed on stderr
@@ -113,10 +116,14 @@ def write_summary(out, spec: SweepSpec, rows: dict) -> dict:
     return summary
 
 
-def headline(group: dict) -> str:
+def _unit(unit: str) -> str:
+    return f" {unit}" if unit else ""
+
+
+def headline(group: dict, unit: str = "") -> str:
     """One line for the terminal / docs: success rate (Wilson CI), median settling time, peak torque."""
     lo, hi = group["success_wilson95"]
-    st, pu = group["settling_time_s"], group["peak_abs_u_Nm"]
+    st, pu = group["settling_time_s"], group["peak_abs_u"]
     parts = [
         f"{group['case']}/{group['controller']}: {group['settled']}/{group['n']} settled "
         f"({100 * group['success_rate']:.1f} %, 95 % CI {100 * lo:.1f}-{100 * hi:.1f} %)",
@@ -125,7 +132,7 @@ def headline(group: dict) -> str:
     if st:
         parts.append(f"settling time median {st['q50']:.2f} s (q95 {st['q95']:.2f} s)")
     if pu:
-        parts.append(f"peak |u| median {pu['q50']:.1f} N m (q95 {pu['q95']:.1f})")
+        parts.append(f"peak |u| median {pu['q50']:.1f}{_unit(unit)} (q95 {pu['q95']:.1f})")
     return "; ".join(parts)
 
 
@@ -137,7 +144,9 @@ def markdown_table(summary: dict) -> str:
 
     lines = [
         "| case | controller | settled / n | success (95 % Wilson) | diverged | ok, not settled "
-        "| settling time s, median [q05, q95] | peak \\|u\\| N m, median [q05, q95] |",
+        "| settling time s, median [q05, q95] | peak \\|u\\|"
+        + _unit(summary.get("units", {}).get("u", ""))
+        + ", median [q05, q95] |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for g in summary["groups"]:
@@ -146,6 +155,6 @@ def markdown_table(summary: dict) -> str:
         lines.append(
             f"| {g['title']} | {g['controller']} | {g['settled']} / {g['n']} | {100 * g['success_rate']:.1f} % "
             f"[{100 * lo:.1f}, {100 * hi:.1f}] | {g['status']['diverged']} | {not_settled} "
-            f"| {q(g['settling_time_s'], 'q50', '.2f')} | {q(g['peak_abs_u_Nm'], 'q50', '.1f')} |"
+            f"| {q(g['settling_time_s'], 'q50', '.2f')} | {q(g['peak_abs_u'], 'q50', '.1f')} |"
         )
     return "\n".join(lines)
