@@ -77,6 +77,7 @@ def one(scenario: str, realisation: str, n: int, t1: float, lanes: int | None = 
         "rollouts": n,
         "t1": t1,
         "devices": len(jax.devices()),
+        "lanes": spec.lanes,
         "first_s": walls[0],
         "second_s": walls[1],
         "steps": steps,
