@@ -234,11 +234,11 @@ def from_dict(raw: dict) -> Scenario:
             raise ScenarioError(f"{_field('observer', key)}: required for plant kind {kind!r}")
 
     # ---- observer's structure: it fixes n and m
-    A = _array(get("observer", "A") if given("observer", "A") else A_default, _field("observer", "A"), None)
+    A = _array(raw.get("observer", {}).get("A", A_default), _field("observer", "A"), None)
     if A.ndim != 2 or A.shape[0] != A.shape[1]:
         raise ScenarioError(f"{_field('observer', 'A')}: must be square, got shape {A.shape}")
     n = A.shape[0]
-    C = _array(get("observer", "C") if given("observer", "C") else C_default, _field("observer", "C"), None)
+    C = _array(raw.get("observer", {}).get("C", C_default), _field("observer", "C"), None)
     if C.ndim != 2 or C.shape[1] != n:
         raise ScenarioError(f"{_field('observer', 'C')}: expected shape (m, {n}), got {C.shape}")
     m = C.shape[0]
@@ -307,7 +307,7 @@ def from_dict(raw: dict) -> Scenario:
     x_hat_init = get("observer", "x_hat_init")
     if isinstance(x_hat_init, str):
         _choice(x_hat_init, _field("observer", "x_hat_init"), ("at_rest",))
-        rest = None if nominal is None else plant.at_rest(jnp.asarray(plant_state))
+        rest = None if nominal is None else plant.at_rest(plant_state)
         if rest is None:
             raise ScenarioError(
                 f"[observer] x_hat_init: 'at_rest' needs a plant with a nominal model and velocities, not kind {kind!r}"

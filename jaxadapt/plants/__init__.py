@@ -14,8 +14,3 @@ from .two_link_arm import TwoLinkArm as TwoLinkArm
 
 for _module in pkgutil.iter_modules(__path__):
     importlib.import_module(f"{__name__}.{_module.name}")
-
-
-def plant_class(kind: str) -> type[AbstractPlant]:
-    """The plant class whose `kind` is `kind` (KeyError if none)."""
-    return PLANTS[kind]

@@ -51,8 +51,8 @@ class AbstractArm(AbstractPlant):
         return cls(**{f.name: f.default if f.uncertain else values[f.name] for f in cls.parameters})
 
     def at_rest(self, state):
-        q = state[: self.joints]
-        return jnp.concatenate([q, jnp.zeros_like(q)])
+        # a product with a constant mask: numpy in, numpy out (no eager jax op at load)
+        return state * np.repeat([1.0, 0.0], self.joints)
 
     @classmethod
     def default_observer(cls):

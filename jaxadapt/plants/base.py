@@ -150,27 +150,41 @@ class AbstractPlant(eqx.Module):
         return {f.name: getattr(self, f.name) for f in self.parameters if f.uncertain}
 
     @classmethod
+    def start_size(cls, n: int, m: int) -> int:
+        """How many numbers the sampled start has."""
+        return next(f for f in cls.initial if f.name == cls.start).resolved(n, m)[0]
+
+    @classmethod
     def columns(cls, n: int, m: int) -> dict[str, str]:
         """The results table's columns for the sampled start and the uncertain
         parameters (matrix entries one column each), with their plot labels."""
         start = next(f for f in cls.initial if f.name == cls.start)
         c = cls.coordinate
-        out = {f"{c}{i + 1}_0": f"${c}_{{{i + 1}}}(0)$" + _unit(start.unit) for i in range(start.resolved(n, m)[0])}
+        out = {_start_column(c, i): f"${c}_{{{i + 1}}}(0)$" + _unit(start.unit) for i in range(cls.start_size(n, m))}
         for f in cls.parameters:
             if f.uncertain:
                 for idx in np.ndindex(*f.resolved(n, m)):
-                    out[f.name + "".join(f"_{i + 1}" for i in idx)] = _tex(f.name, idx) + _unit(f.unit)
+                    out[_column(f.name, idx)] = _tex(f.name, idx) + _unit(f.unit)
         return out
 
     def column_values(self, start: Float[Array, " d"]) -> dict:
         """The row entries named by `columns`."""
-        values = {f"{self.coordinate}{i + 1}_0": start[i] for i in range(start.shape[0])}
+        values = {_start_column(self.coordinate, i): start[i] for i in range(start.shape[0])}
         for f in self.parameters:
             if f.uncertain:
                 value = jnp.asarray(getattr(self, f.name))
                 for idx in np.ndindex(*value.shape):
-                    values[f.name + "".join(f"_{i + 1}" for i in idx)] = value[idx]
+                    values[_column(f.name, idx)] = value[idx]
         return values
+
+
+def _start_column(coordinate: str, i: int) -> str:
+    return f"{coordinate}{i + 1}_0"
+
+
+def _column(name: str, idx: tuple) -> str:
+    """ "L1" -> "L1", ("G", (0, 1)) -> "G_1_2"."""
+    return name + "".join(f"_{i + 1}" for i in idx)
 
 
 def _unit(unit: str) -> str:

@@ -65,7 +65,7 @@ def draw(sampler: Sampler, base: Scenario, seed: int, index) -> Sample:
         values = [jnp.asarray(getattr(plant, k)) for k in names]
         sizes = [v.size for v in values]
         factors = jax.random.uniform(k_par, (sum(sizes),), init.plant.dtype, 1 - sampler.perturb, 1 + sampler.perturb)
-        parts = jnp.split(factors, np.cumsum(sizes)[:-1]) if len(sizes) > 1 else [factors]
+        parts = jnp.split(factors, np.cumsum(sizes)[:-1])
         scaled = tuple(v * f.reshape(v.shape) for v, f in zip(values, parts))
         plant = eqx.tree_at(lambda p: tuple(getattr(p, k) for k in names), plant, scaled)
     initial = perturb_estimates(

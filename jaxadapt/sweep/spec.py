@@ -193,7 +193,7 @@ def _sample_settings(raw: dict, where: str, scenario: Scenario) -> tuple[dict, S
     """Validate a [sample] table for `scenario`'s plant; returns (settings, sampler,
     number of q0 points or None). q0 keys set the plant's `start` (d numbers)."""
     plant = scenario.plant
-    d = int(plant.start_of(np.asarray(scenario.initial.plant)).shape[0])
+    d = plant.start_size(scenario.design.A.shape[0], scenario.design.C.shape[0])
     stem = plant.coordinate
     vector = lambda value, w: _vector(value, w, d, stem)  # noqa: E731
     uncertain = [f.name for f in plant.parameters if f.uncertain]

@@ -248,7 +248,7 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     if not isinstance(get("batch", "resample"), bool):
         raise ScenarioError(f"[batch] resample: expected true or false, got {get('batch', 'resample')!r}")
     bc["resample"] = get("batch", "resample")
-    d = int(base.plant.start_of(np.asarray(base.initial.plant)).shape[0])
+    d = base.plant.start_size(base.design.A.shape[0], base.design.C.shape[0])
     lo = _vector([-0.5] * d if get("batch", "q0_low") is None else get("batch", "q0_low"), "[batch] q0_low", d)
     hi = _vector([0.5] * d if get("batch", "q0_high") is None else get("batch", "q0_high"), "[batch] q0_high", d)
     if np.any(hi < lo):
