@@ -19,9 +19,23 @@ jax.config.update("jax_enable_x64", True)
 # command-line subprocesses alike), outside the user's home: a program one worker
 # compiled, the others load
 os.environ.setdefault("JAXADAPT_CACHE_DIR", os.path.join(tempfile.gettempdir(), f"jaxadapt-test-cache-{os.getuid()}"))
-from jaxadapt.cache import enable_cache  # noqa: E402
+import pytest  # noqa: E402
+
+from jaxadapt.cache import cacheable_checks, enable_cache  # noqa: E402
 
 enable_cache()
+
+
+@pytest.fixture(scope="module")
+def cacheable_programs():
+    """The module's programs traced with equinox's checks as NaNs, so that they are
+    stored in and loaded from the persistent cache (`jaxadapt.cache.cacheable_checks`:
+    diffrax's save-time check is otherwise a host callback, which jax never caches).
+    For modules that test no raised check: a failed one gives NaNs, which their value
+    assertions see. `pytestmark = pytest.mark.usefixtures("cacheable_programs")`."""
+    with cacheable_checks():
+        yield
+
 
 # property tests: a fixed, derandomised budget in CI; the full one with HYPOTHESIS_PROFILE=full
 _common = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

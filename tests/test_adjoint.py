@@ -50,11 +50,20 @@ def _masked_loss(r):
     return track + 1e-4 * final_gain
 
 
+def _fall_penalty(r):
+    """(T - t_final) of the rollouts that fell: a derivative through the stop time."""
+    return jnp.sum(jnp.where(r.status == OK, 0.0, TS[-1] - r.t_final))
+
+
 @pytest.fixture(scope="module")
 def masked():
-    """The masked loss, its gradient (default adjoint) and the rollouts, in one compiled
-    program (compilation is what these tests spend)."""
-    return cached_jit(jax.value_and_grad(lambda g: (_masked_loss(r := _rollouts(g)), r), has_aux=True))
+    """The masked loss plus `w` times the fall penalty, its gradient (default adjoint)
+    and the rollouts, in one compiled program (compilation is what these tests spend).
+    With w = 0 no cotangent reaches the stop; w = 1 must be refused. Traced in raise
+    mode, as a user's program is."""
+    loss = lambda g, w: (_masked_loss(r := _rollouts(g)) + w * _fall_penalty(r), r)  # noqa: E731
+    value_and_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    return lambda g, w=0.0: value_and_grad(g, jnp.asarray(w))
 
 
 def test_batch_has_a_rollout_stopped_early(masked):
@@ -72,15 +81,10 @@ def test_default_adjoint_matches_central_differences_with_an_early_stop(masked):
     assert abs(ad - fd) <= 1e-6 * abs(fd), (ad, fd)
 
 
-def test_gradient_through_the_stop_time_is_refused():
+def test_gradient_through_the_stop_time_is_refused(masked):
     """A fall penalty (T - t_final) would get a zero derivative: it raises instead."""
-
-    def loss(g):
-        r = _rollouts(g)
-        return _masked_loss(r) + jnp.sum(jnp.where(r.status == OK, 0.0, TS[-1] - r.t_final))
-
     with pytest.raises(Exception, match="stopped early"):
-        jax.block_until_ready(jax.jit(jax.grad(loss))(jnp.asarray(1.0)))
+        jax.block_until_ready(masked(jnp.asarray(1.0), 1.0))
     assert "docs/tuning.md" in STOP_GRADIENT_MESSAGE
 
 

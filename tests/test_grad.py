@@ -1,7 +1,6 @@
 """jax.grad through a rollout matches central finite differences."""
 
 import dataclasses
-import functools
 
 import equinox as eqx
 import jax
@@ -19,18 +18,18 @@ def _rollout_loss(r):
     return jnp.sum(0.5 * (y2[1:] + y2[:-1]) * jnp.diff(r.ts)) + 1e-4 * jnp.sum(r.final.K**2)
 
 
-@functools.cache
-def _value_and_grad(switch="continuous", integrator=Integrator(solver="rk4", dt=0.005)):
-    """The loss and its gradient w.r.t. (sigma0, K0, A_m), one compiled program per
-    switch shared by the tests below (compilation, not integration, is what they
-    spend): the finite differences take its value."""
+def _value_and_grad(integrator=Integrator(solver="rk4", dt=0.005)):
+    """The loss and its gradient w.r.t. (sigma0, K0, A_m) under the continuous switch,
+    one compiled program (compilation, not integration, is what the test spends):
+    the finite differences take its value. The hard switch's zero K0 derivative is a
+    property of the vector field (tests/test_switching.py)."""
     sc = paper_scenario("fig6_7")
     base = sc.design
     ts = jnp.linspace(0.0, 2.0, 101)
 
     def loss(sigma0, K0, A_m):
         design = eqx.tree_at(lambda d: (d.sigma0, d.K0, d.A_m), base, (sigma0, K0, A_m))
-        design = dataclasses.replace(design, switch=switch, realisation="reduced")  # compiles faster than "full"
+        design = dataclasses.replace(design, switch="continuous", realisation="reduced")  # compiles faster than "full"
         loop = make_loop(sc.plant, design)
         r = simulate(loop, initial_state(loop, sc.initial), ts, integrator)
         return _rollout_loss(r)
@@ -49,7 +48,7 @@ def _central(f, args, i, index, h):
 
 
 def test_grad_matches_finite_differences():
-    value_and_grad, args = _value_and_grad("continuous")
+    value_and_grad, args = _value_and_grad()
     grads = value_and_grad(*args)[1]
     loss = lambda *a: value_and_grad(*a)[0]  # noqa: E731
     checks = [
@@ -65,16 +64,6 @@ def test_grad_matches_finite_differences():
         fd = _central(loss, args, i, index, h)
         assert abs(float(g)) > 1e-8, (i, index)  # a real, nonzero sensitivity
         np.testing.assert_allclose(g, fd, rtol=1e-4, err_msg=f"argument {i} entry {index}")
-
-
-def test_hard_switch_has_no_K0_gradient_but_continuous_does():
-    """method.md: the hard switch's derivative w.r.t. K0 is zero almost everywhere."""
-    hard_value_and_grad, args = _value_and_grad("hard")
-    hard, cont = hard_value_and_grad(*args)[1], _value_and_grad("continuous")[0](*args)[1]
-    assert float(hard[1]) == 0.0
-    assert abs(float(cont[1])) > 1e-8
-    # the other constants keep their gradient under the hard switch
-    assert abs(float(hard[0])) > 1e-8 and np.all(np.isfinite(np.asarray(hard[2])))
 
 
 @pytest.mark.parametrize("realisation", ["reduced"])

@@ -19,6 +19,8 @@ from jaxadapt import (
     simulate,
 )
 
+pytestmark = pytest.mark.usefixtures("cacheable_programs")  # conftest.py
+
 A = jnp.array([[0.0, 1.0], [-1.0, -2.0]])
 C = jnp.array([[1.0, 0.0]])
 G = jnp.array([[0.5], [-2.6]])

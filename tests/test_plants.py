@@ -10,6 +10,8 @@ from reference import arm_rhs
 from jaxadapt import TwoLinkArm, plant_truth
 from jaxadapt.scenario import PAPER_A, PAPER_C
 
+pytestmark = pytest.mark.usefixtures("cacheable_programs")  # conftest.py
+
 ARMS = [TwoLinkArm(), TwoLinkArm(0.7, 1.3, 1.3, 0.7), TwoLinkArm(1.2, 0.8, 0.9, 1.4, 9.7)]
 
 

@@ -11,6 +11,8 @@ from scipy.integrate import solve_ivp
 from jaxadapt import Integrator, initial_state, make_loop, simulate
 from jaxadapt.assemble import Initial
 
+pytestmark = pytest.mark.usefixtures("cacheable_programs")  # conftest.py
+
 
 def _compare(loop, design, state0, t1, integrator):
     ts = jnp.linspace(0.0, t1, 11)

@@ -17,7 +17,9 @@ import jax
 jax.config.update("jax_cpu_collectives_implementation", "gloo")
 jax.distributed.initialize(coordinator_address=sys.argv[1], num_processes=2, process_id=int(sys.argv[2]))
 jax.config.update("jax_enable_x64", True)
+from jaxadapt.cache import enable_cache
 from jaxadapt.sweep import load_spec, run_sweep
+enable_cache()  # as the command does: process 0 loads its program (jax caches process 0's only)
 assert len(jax.devices()) == 2 and len(jax.local_devices()) == 1
 run_sweep(load_spec(sys.argv[3]), sys.argv[4], progress=False, plots=False)
 """

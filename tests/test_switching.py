@@ -1,10 +1,14 @@
 """The switching rules of (32) as Modules, and the "off" rule (no sigma-modification)."""
 
+import dataclasses
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import dense_of, paper_scenario, random_state
+from jax.flatten_util import ravel_pytree
 from reference import flatten
 
 from jaxadapt import from_dict, make_loop
@@ -25,6 +29,34 @@ def test_rule_values(k_norm, hard, continuous):
     assert float(Hard()(k, K0)) == hard
     assert float(Continuous()(k, K0)) == continuous
     assert float(Off()(k, K0)) == 0.0
+
+
+def test_hard_switch_has_no_K0_derivative_but_continuous_does():
+    """method.md: the hard switch's derivative w.r.t. K0 is zero almost everywhere. K0
+    enters the closed loop only through the switch, so the whole vector field's K0
+    derivative is zero, and with it that of any rollout (hence tuning uses "continuous")."""
+    sc = paper_scenario()
+
+    def field_dK0(switch, state):
+        def f(K0):
+            design = dataclasses.replace(eqx.tree_at(lambda d: d.K0, sc.design, K0), switch=switch)
+            return ravel_pytree(make_loop(sc.plant, design).vector_field(0.0, state))[0]
+
+        return jax.jacfwd(f)(jnp.asarray(150.0))
+
+    loop = make_loop(sc.plant, sc.design)
+    for i in range(3):
+        state = random_state(loop, jax.random.PRNGKey(i))
+        # ||k|| on the continuous ramp [K0, 2 K0]: both rules have sigma switched on
+        state = state._replace(K=state.K * 225.0 / jnp.linalg.norm(state.K))
+        hard, cont = field_dK0("hard", state), field_dK0("continuous", state)
+        assert np.all(hard == 0.0)
+        assert np.max(np.abs(cont)) > 1e-6
+        # the K-rows alone move: sigma K is the only K0 term
+        K_rows = np.zeros(cont.shape, bool)
+        sizes = [x.size for x in state]
+        K_rows[sum(sizes[:5]) : sum(sizes[:6])] = True
+        assert np.all(cont[~K_rows] == 0.0) and np.all(cont[K_rows] != 0.0)
 
 
 def test_off_drops_sigma_and_keeps_the_gradient_law():

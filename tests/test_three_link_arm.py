@@ -10,6 +10,8 @@ from reference import flatten, three_link_rhs
 
 from jaxadapt import ThreeLinkArm, from_dict, make_loop, plant_truth
 
+pytestmark = pytest.mark.usefixtures("cacheable_programs")  # conftest.py
+
 ARMS = [ThreeLinkArm(), ThreeLinkArm(0.7, 1.3, 0.9, 1.3, 0.7, 1.2), ThreeLinkArm(1.1, 0.8, 1.25, 0.9, 1.4, 0.75, 9.7)]
 
 

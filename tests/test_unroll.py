@@ -12,6 +12,8 @@ from jaxadapt.engine import simulate_batch
 from jaxadapt.sweep.samplers import Sampler, draw_batch
 from jaxadapt.unroll import Unrolled, batch_last
 
+pytestmark = pytest.mark.usefixtures("cacheable_programs")  # conftest.py
+
 
 def with_realisation(design: Design, realisation: str) -> Design:
     fields = {f: getattr(design, f) for f in design.__dataclass_fields__}

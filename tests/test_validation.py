@@ -11,6 +11,8 @@ from helpers import paper_scenario
 from jaxadapt import Integrator, initial_state, make_loop, simulate
 from jaxadapt.scenario import ScenarioError, from_dict, load
 
+pytestmark = pytest.mark.usefixtures("cacheable_programs")  # conftest.py
+
 BAD = [
     ({"plant": {"M1": -1.0}}, r"\[plant\] M1"),
     ({"plant": {"L2": 0.0}}, r"\[plant\] L2"),

@@ -10,6 +10,8 @@ from reference import flatten
 from jaxadapt import make_loop
 from jaxadapt.design import certificate_margin, spr_pair
 
+pytestmark = pytest.mark.usefixtures("cacheable_programs")  # conftest.py
+
 
 def _compare(loop, design, key):
     state = random_state(loop, key)
