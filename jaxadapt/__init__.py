@@ -23,12 +23,14 @@ from .filters import FilterBank as FilterBank
 from .filters import faddeev_leverrier as faddeev_leverrier
 from .metrics import summarise as summarise
 from .observer import AdaptiveObserver as AdaptiveObserver
+from .observer import ObserverState as ObserverState
 from .plants import AbstractArm as AbstractArm
 from .plants import AbstractPlant as AbstractPlant
 from .plants import LinearPlant as LinearPlant
 from .plants import ThreeLinkArm as ThreeLinkArm
 from .plants import TwoLinkArm as TwoLinkArm
 from .regulator import AdaptiveRegulator as AdaptiveRegulator
+from .regulator import RegulatorState as RegulatorState
 from .scenario import Scenario as Scenario
 from .scenario import ScenarioError as ScenarioError
 from .scenario import from_dict as from_dict

@@ -6,22 +6,18 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from ._types import Array, Float
-from .observer import AdaptiveObserver
+from .observer import AdaptiveObserver, ObserverState
 from .plants import AbstractPlant
-from .regulator import AdaptiveRegulator
+from .regulator import AdaptiveRegulator, RegulatorState
 
 
 class ClosedLoopState(NamedTuple):
-    """Everything that evolves. Filter shapes depend on the realisation:
-    X is (2m, n, n) full or (2m, n) reduced; Y is (n, n, n) full or (n, n) reduced."""
+    """Everything that evolves, each part owned by its component. Its leaves, in
+    order: plant, x_hat, B_hat, G_hat, X, K, Y."""
 
     plant: Float[Array, " p"]
-    x_hat: Float[Array, " n"]
-    B_hat: Float[Array, "n m"]
-    G_hat: Float[Array, "n m"]
-    X: Float[Array, "2m n ..."]
-    K: Float[Array, "m n"]
-    Y: Float[Array, "n n ..."]
+    observer: ObserverState
+    regulator: RegulatorState
 
 
 class Multisine(eqx.Module):
@@ -48,44 +44,26 @@ class ClosedLoop(eqx.Module):
     excitation: Multisine | None = None
 
     def init(self, plant_state, x_hat, B_hat, G_hat, K) -> ClosedLoopState:
-        """The initial state; every filter starts at zero, as (8) and (15) require."""
-        x_hat = jnp.asarray(x_hat)
-        m, n = jnp.shape(K)
-        dtype = x_hat.dtype
-        return ClosedLoopState(
-            plant=jnp.asarray(plant_state, dtype),
-            x_hat=x_hat,
-            B_hat=jnp.asarray(B_hat, dtype),
-            G_hat=jnp.asarray(G_hat, dtype),
-            X=self.observer.filters.init(2 * m, dtype),
-            K=jnp.asarray(K, dtype),
-            Y=self.regulator.filters.init(n, dtype),
-        )
+        """The initial state, in x_hat's dtype; every filter starts at zero, as (8) and (15) require."""
+        observer = self.observer.init(x_hat, B_hat, G_hat)
+        dtype = observer.x_hat.dtype
+        return ClosedLoopState(jnp.asarray(plant_state, dtype), observer, self.regulator.init(K, dtype))
 
     def vector_field(self, t, state: ClosedLoopState, args=None) -> ClosedLoopState:
         """d/dt of the whole closed-loop state."""
         y = self.plant.output(state.plant)
         u = self.input(t, state)
-        x_hat_dot, B_hat_dot, G_hat_dot, X_dot = self.observer.derivatives(
-            state.x_hat, state.B_hat, state.G_hat, state.X, u, y
-        )
-        K_dot, Y_dot = self.regulator.derivatives(state.K, state.Y, state.x_hat, state.B_hat, y)
-        return ClosedLoopState(
-            plant=self.plant.vector_field(state.plant, u),
-            x_hat=x_hat_dot,
-            B_hat=B_hat_dot,
-            G_hat=G_hat_dot,
-            X=X_dot,
-            K=K_dot,
-            Y=Y_dot,
-        )
+        obs = state.observer
+        observer = self.observer.derivatives(obs, u, y)
+        regulator = self.regulator.derivatives(state.regulator, obs.x_hat, obs.B_hat, y)
+        return ClosedLoopState(self.plant.vector_field(state.plant, u), observer, regulator)
 
     def input(self, t, state: ClosedLoopState) -> Float[Array, " m"]:
-        u = self.regulator.control(state.K, state.x_hat)
+        u = self.regulator.control(state.regulator.K, state.observer.x_hat)
         return u if self.excitation is None else u + self.excitation(t)
 
     def outputs(self, state: ClosedLoopState, t=None) -> dict[str, Array]:
         """y, u and e1 = C x_hat - y at one state (vmap for a trajectory); `t` is
         needed only with an excitation."""
         y = self.plant.output(state.plant)
-        return {"y": y, "u": self.input(t, state), "e1": self.observer.C @ state.x_hat - y}
+        return {"y": y, "u": self.input(t, state), "e1": self.observer.C @ state.observer.x_hat - y}

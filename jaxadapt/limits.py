@@ -62,7 +62,7 @@ def check_memory(estimate: float, what: str, where: str) -> None:
 
 
 def state_size(n: int, m: int, p: int, realisation: str) -> int:
-    """Floats in one closed-loop state (closed_loop.ClosedLoopState)."""
+    """Floats in one closed-loop state (closed_loop.ClosedLoopState: plant, observer, regulator)."""
     filters = (2 * m + n) * n * (n if realisation == "full" else 1)
     return p + n + 3 * n * m + filters
 

@@ -56,11 +56,9 @@ class Signals(eqx.Module):
 
     def __call__(self, t, state: ClosedLoopState, args=None) -> Trace:
         out = self.loop.outputs(state, t)
-        Yi = self.loop.regulator.filters.matrices(state.Y)
-        margin = self.certificate(self.loop.observer.C, Yi, state.B_hat, state.K)
-        return Trace(
-            out["y"], out["u"], out["e1"], jnp.sqrt(jnp.sum(state.K**2)), margin, state.B_hat, state.G_hat, state.K
-        )
+        (_, B_hat, G_hat, _), (K, Y) = state.observer, state.regulator
+        margin = self.certificate(self.loop.observer.C, self.loop.regulator.filters.matrices(Y), B_hat, K)
+        return Trace(out["y"], out["u"], out["e1"], jnp.sqrt(jnp.sum(K**2)), margin, B_hat, G_hat, K)
 
 
 def trace_fn(loop: ClosedLoop, design: Design) -> Signals:

@@ -1,10 +1,22 @@
 """The adaptive observer of method.md (4), (7), (8)."""
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax.numpy as jnp
 
 from ._types import Array, Float, Scalar
 from .filters import FilterBank
+
+
+class ObserverState(NamedTuple):
+    """The observer's state: the estimates x_hat (4), B_hat, G_hat (7) and the
+    filters X of (8), (2m, n, n) full or (2m, n) reduced."""
+
+    x_hat: Float[Array, " n"]
+    B_hat: Float[Array, "n m"]
+    G_hat: Float[Array, "n m"]
+    X: Float[Array, "2m n ..."]
 
 
 class AdaptiveObserver(eqx.Module):
@@ -34,8 +46,18 @@ class AdaptiveObserver(eqx.Module):
     def A0(self) -> Float[Array, "n n"]:
         return self.filters.A
 
-    def derivatives(self, x_hat, B_hat, G_hat, X, u, y):
-        """(x_hat', B_hat', G_hat', X') for the filter state X of the bank."""
+    def init(self, x_hat, B_hat, G_hat, dtype=None) -> ObserverState:
+        """The initial state (in x_hat's dtype unless `dtype` is given); X(0) = 0, as (8) requires."""
+        x_hat = jnp.asarray(x_hat, dtype)
+        dtype = x_hat.dtype
+        m = jnp.shape(B_hat)[1]
+        return ObserverState(
+            x_hat, jnp.asarray(B_hat, dtype), jnp.asarray(G_hat, dtype), self.filters.init(2 * m, dtype)
+        )
+
+    def derivatives(self, state: ObserverState, u: Float[Array, " m"], y: Float[Array, " m"]) -> ObserverState:
+        """d/dt of the observer's state, (4), (7), (8)."""
+        x_hat, B_hat, G_hat, X = state
         m = y.shape[0]
         Xj = self.filters.matrices(X)  # (2m, n, n)
         e1 = self.C @ x_hat - y
@@ -44,4 +66,4 @@ class AdaptiveObserver(eqx.Module):
         v = jnp.einsum("jnk,kj->n", Xj, theta_dot)  # sum_j X_j theta_j'
         x_hat_dot = self.A0 @ x_hat + (G_hat - self.G0) @ y + B_hat @ u + v
         X_dot = self.filters.derivative(X, jnp.concatenate([u, y]))
-        return x_hat_dot, theta_dot[:, :m], theta_dot[:, m:], X_dot
+        return ObserverState(x_hat_dot, theta_dot[:, :m], theta_dot[:, m:], X_dot)

@@ -84,10 +84,10 @@ def parameters_gains(result, scenario, title, path):
     one row per matrix; the legend names each entry [i, j] (1-based) with its
     initial and final values."""
     t, keep = _valid(result)
-    st = result.rollout.states
+    obs, reg = result.rollout.states.observer, result.rollout.states.regulator
     fig, axes = _panels(result, t, 3, 2.8)
     names = {"B_hat": r"$\hat B$", "G_hat": r"$\hat G$", "K": "$K$"}
-    for row, (name, x) in zip(axes, (("B_hat", st.B_hat), ("G_hat", st.G_hat), ("K", st.K))):
+    for row, (name, x) in zip(axes, (("B_hat", obs.B_hat), ("G_hat", obs.G_hat), ("K", reg.K))):
         x = np.asarray(x)[keep]
         shape = x.shape[1:]
         x = x.reshape(len(t), -1)

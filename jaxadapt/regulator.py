@@ -1,5 +1,7 @@
 """The adaptive regulator of method.md (12), (15), (31), (32)."""
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax.numpy as jnp
 
@@ -7,6 +9,14 @@ from ._types import Array, Float, Scalar
 from .design import safe_sqrt
 from .filters import FilterBank
 from .switching import SWITCH_RULES, SWITCHES, AbstractSwitch
+
+
+class RegulatorState(NamedTuple):
+    """The regulator's state: the gain K of (12), (31) and the filters Y of (15),
+    (n, n, n) full or (n, n) reduced."""
+
+    K: Float[Array, "m n"]
+    Y: Float[Array, "n n ..."]
 
 
 class AdaptiveRegulator(eqx.Module):
@@ -45,9 +55,17 @@ class AdaptiveRegulator(eqx.Module):
         k_norm = safe_sqrt(jnp.sum(K**2))
         return self.sigma0 * safe_sqrt(jnp.sum(y**2)) * self.switch(k_norm, self.K0)
 
-    def derivatives(self, K, Y, x_hat, B_hat, y):
-        """(K', Y') for the filter state Y of the bank."""
+    def init(self, K, dtype=None) -> RegulatorState:
+        """The initial state (in K's dtype unless `dtype` is given); Y(0) = 0, as (15) requires."""
+        K = jnp.asarray(K, dtype)
+        return RegulatorState(K, self.filters.init(K.shape[1], K.dtype))
+
+    def derivatives(
+        self, state: RegulatorState, x_hat: Float[Array, " n"], B_hat: Float[Array, "n m"], y: Float[Array, " m"]
+    ) -> RegulatorState:
+        """d/dt of the regulator's state, (15), (31), (32)."""
+        K, Y = state
         Yi = self.filters.matrices(Y)  # (n, n, n)
         grad = B_hat.T @ jnp.einsum("ikn,k->ni", Yi, self.C.T @ y)  # column i: B_hat^T Y_i^T C^T y
         K_dot = -self.gamma * grad - self.sigma(K, y) * K
-        return K_dot, self.filters.derivative(Y, x_hat)
+        return RegulatorState(K_dot, self.filters.derivative(Y, x_hat))

@@ -5,7 +5,17 @@ import jax.numpy as jnp
 import numpy as np
 from reference import DenseLoop
 
-from jaxadapt import ClosedLoop, ClosedLoopState, Design, LinearPlant, TwoLinkArm, make_loop, place_observer_poles
+from jaxadapt import (
+    ClosedLoop,
+    ClosedLoopState,
+    Design,
+    LinearPlant,
+    ObserverState,
+    RegulatorState,
+    TwoLinkArm,
+    make_loop,
+    place_observer_poles,
+)
 from jaxadapt.cache import cacheable_checks
 from jaxadapt.plants import AbstractArm, ThreeLinkArm
 from jaxadapt.reproduce import scenario_path
@@ -80,9 +90,11 @@ def random_state(loop: ClosedLoop, key, scale=0.5) -> ClosedLoopState:
     """A random full-realisation state of the right shapes."""
     n, m = loop.observer.A.shape[0], loop.observer.C.shape[0]
     p = 2 * m if isinstance(loop.plant, AbstractArm) else n
-    shapes = ClosedLoopState(plant=(p,), x_hat=(n,), B_hat=(n, m), G_hat=(n, m), X=(2 * m, n, n), K=(m, n), Y=(n, n, n))
-    keys = jax.random.split(key, 7)
-    return ClosedLoopState(*[scale * jax.random.normal(k, s) for k, s in zip(keys, shapes)])
+    shapes = [(p,), (n,), (n, m), (n, m), (2 * m, n, n), (m, n), (n, n, n)]  # plant, x_hat, B_hat, G_hat, X, K, Y
+    plant, x_hat, B_hat, G_hat, X, K, Y = [
+        scale * jax.random.normal(k, s) for k, s in zip(jax.random.split(key, 7), shapes)
+    ]
+    return ClosedLoopState(plant, ObserverState(x_hat, B_hat, G_hat, X), RegulatorState(K, Y))
 
 
 __all__ = ["paper_scenario", "random_linear_design", "dense_of", "random_state", "make_loop"]

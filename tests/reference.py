@@ -127,16 +127,17 @@ class DenseLoop:
 
 def flatten(state):
     """jaxadapt's ClosedLoopState (full realisation) -> DenseLoop's flat layout."""
-    X = np.asarray(state.X)  # (2m, n, n), X[j] = X_j
-    Y = np.asarray(state.Y)  # (n, n, n), Y[i] = Y_i
-    theta = vec(np.concatenate([np.asarray(state.B_hat), np.asarray(state.G_hat)], axis=1))
+    plant, (x_hat, B_hat, G_hat, X), (K, Y) = state
+    X = np.asarray(X)  # (2m, n, n), X[j] = X_j
+    Y = np.asarray(Y)  # (n, n, n), Y[i] = Y_i
+    theta = vec(np.concatenate([np.asarray(B_hat), np.asarray(G_hat)], axis=1))
     return np.concatenate(
         [
-            np.asarray(state.plant),
-            np.asarray(state.x_hat),
+            np.asarray(plant),
+            np.asarray(x_hat),
             theta,
             vec(np.concatenate(list(X), axis=1)),
-            vec(np.asarray(state.K)),
+            vec(np.asarray(K)),
             vec(np.concatenate(list(Y), axis=1)),
         ]
     )

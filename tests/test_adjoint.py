@@ -35,7 +35,7 @@ def _rollouts(gamma_theta, adjoint=diffrax.RecursiveCheckpointAdjoint()):
 
     def one(q0):
         init = sc.initial._replace(plant=sc.initial.plant.at[:2].set(q0))
-        saves = lambda t, s, args: {"y": loop.outputs(s)["y"], "K": s.K}  # noqa: E731
+        saves = lambda t, s, args: {"y": loop.outputs(s)["y"], "K": s.regulator.K}  # noqa: E731
         return simulate(loop, initial_state(loop, init), TS, INTEGRATOR, saveat_fn=saves, adjoint=adjoint)
 
     return jax.vmap(one)(Q0)

@@ -16,7 +16,7 @@ from jaxadapt import Integrator, initial_state, make_loop, simulate
 def _rollout_loss(r):
     """integral of |q|^2 (trapezoid on the save grid) plus a small final-gain term."""
     y2 = jnp.sum(r.states.plant[:, :2] ** 2, axis=-1)
-    return jnp.sum(0.5 * (y2[1:] + y2[:-1]) * jnp.diff(r.ts)) + 1e-4 * jnp.sum(r.final.K**2)
+    return jnp.sum(0.5 * (y2[1:] + y2[:-1]) * jnp.diff(r.ts)) + 1e-4 * jnp.sum(r.final.regulator.K**2)
 
 
 @functools.cache

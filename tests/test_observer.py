@@ -56,16 +56,16 @@ def test_identifies_B_and_G_under_persistent_excitation(realisation):
     )
     _, r = _rollout(excitation, 200.0, gamma=100.0, realisation=realisation)
     assert int(r.status) == 0
-    err_B = jnp.linalg.norm(r.final.B_hat - B) / jnp.linalg.norm(B)
-    err_G = jnp.linalg.norm(r.final.G_hat - G) / jnp.linalg.norm(G)
+    err_B = jnp.linalg.norm(r.final.observer.B_hat - B) / jnp.linalg.norm(B)
+    err_G = jnp.linalg.norm(r.final.observer.G_hat - G) / jnp.linalg.norm(G)
     assert err_B < 0.01 and err_G < 0.01, (err_B, err_G)
 
 
 def test_output_error_vanishes_without_excitation():
     loop, r = _rollout(None, 40.0)
     assert int(r.status) == 0
-    e1 = jnp.abs(r.states.x_hat[:, 0] - r.states.plant[:, 0])
+    e1 = jnp.abs(r.states.observer.x_hat[:, 0] - r.states.plant[:, 0])
     assert e1[0] > 0.5  # it starts far off ...
     assert e1[-1] < 1e-4  # ... and ends near zero
     # but without excitation the parameters need not be identified
-    assert jnp.linalg.norm(r.final.B_hat - B) / jnp.linalg.norm(B) > 0.05
+    assert jnp.linalg.norm(r.final.observer.B_hat - B) / jnp.linalg.norm(B) > 0.05

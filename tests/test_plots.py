@@ -21,7 +21,11 @@ def _result(t1=150.0, settling=4.4, dt=0.05):
     K = rng.normal(size=(2, 4)) * (1 + 0.01 * (1 - decay[:, :, None]))
     y = np.hstack([0.8 * decay * np.cos(t)[:, None], -0.8 * decay])
     return SimpleNamespace(
-        rollout=SimpleNamespace(ts=t, valid=np.ones(len(t), bool), states=SimpleNamespace(B_hat=B, G_hat=G, K=K)),
+        rollout=SimpleNamespace(
+            ts=t,
+            valid=np.ones(len(t), bool),
+            states=SimpleNamespace(observer=SimpleNamespace(B_hat=B, G_hat=G), regulator=SimpleNamespace(K=K)),
+        ),
         signals={"y": y, "u": 10 * y},
         summary={"settling_time": settling},
     )

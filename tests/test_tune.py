@@ -166,12 +166,13 @@ def test_certificate_margin_matches_its_literal_form(problem):
     state = loop.init(
         jnp.zeros(4), jnp.zeros(4), problem.base.initial.B_hat, problem.base.initial.G_hat, problem.base.initial.K
     )
+    obs, reg = state.observer, state.regulator
     state = state._replace(
-        Y=jax.random.normal(k[0], state.Y.shape),
-        B_hat=state.B_hat * (1 + 0.1 * jax.random.normal(k[1], state.B_hat.shape)),
+        observer=obs._replace(B_hat=obs.B_hat * (1 + 0.1 * jax.random.normal(k[1], obs.B_hat.shape))),
+        regulator=reg._replace(Y=jax.random.normal(k[0], reg.Y.shape)),
     )
     P = spr_pair(d.A_m, d.C, d.Q)[0]
-    Yi, B, K, C = filters.matrices(state.Y), state.B_hat, state.K, d.C
+    Yi, B, K, C = filters.matrices(state.regulator.Y), state.observer.B_hat, state.regulator.K, d.C
     YB = jnp.concatenate([Yi[i] @ B for i in range(Yi.shape[0])], axis=1)
     YBk = sum(Yi[i] @ B @ K[:, i] for i in range(Yi.shape[0]))
     literal = (

@@ -219,9 +219,9 @@ def test_reduced_realisation_reproduces_full_over_a_rollout():
         loop = make_loop(sc.plant, with_realisation(sc.design, realisation))
         r = jax.jit(lambda s0: simulate(loop, s0, ts, integrator))(initial_state(loop, sc.initial))
         assert int(r.status) == 0
-        X = jax.vmap(loop.observer.filters.matrices)(r.states.X)
-        Y = jax.vmap(loop.regulator.filters.matrices)(r.states.Y)
-        finals[realisation] = (r.states.plant, r.states.x_hat, r.states.B_hat, r.states.G_hat, r.states.K, X, Y)
+        (x_hat, B_hat, G_hat, X), (K, Y) = r.states.observer, r.states.regulator
+        X, Y = jax.vmap(loop.observer.filters.matrices)(X), jax.vmap(loop.regulator.filters.matrices)(Y)
+        finals[realisation] = (r.states.plant, x_hat, B_hat, G_hat, K, X, Y)
     for full, reduced in zip(finals["full"], finals["reduced"]):
         scale = float(jnp.max(jnp.abs(full)))
         np.testing.assert_allclose(reduced, full, rtol=0, atol=1e-7 * max(scale, 1.0))

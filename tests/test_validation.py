@@ -81,7 +81,7 @@ def test_blow_up_is_reported_as_diverged_with_finite_data():
     assert 0.0 < float(r.t_final) < 5.0  # stopped early, at the fall
     valid = np.asarray(r.valid)
     assert valid.sum() > 10 and not valid.all()
-    for leaf in (r.states.plant, r.states.K, r.states.x_hat):
+    for leaf in (r.states.plant, r.states.regulator.K, r.states.observer.x_hat):
         assert np.all(np.isfinite(np.asarray(leaf)))
     assert np.max(np.abs(np.asarray(r.final.plant[:2]))) >= np.pi  # the event fired on |q| > y_max
 
@@ -93,7 +93,7 @@ def test_nonfinite_state_is_diverged_not_nan():
     for integrator in (sc.integrator, Integrator(solver="rk4", dt=0.01)):
         r = simulate(loop, initial_state(loop, init), jnp.asarray(sc.ts[:101]), integrator)
         assert int(r.status) == 1
-        assert np.all(np.isfinite(np.asarray(r.states.K)))
+        assert np.all(np.isfinite(np.asarray(r.states.regulator.K)))
 
 
 def test_scenario_round_trips_through_toml(tmp_path):

@@ -46,7 +46,9 @@ def test_certificate_margin_matches_dense():
     P, _, _ = spr_pair(design.A_m, design.C, design.Q)
     for i in range(3):
         state = random_state(loop, jax.random.PRNGKey(i))
-        ours = certificate_margin(P, design.mu, design.C, design.sigma0, state.Y, state.B_hat, state.K)
+        ours = certificate_margin(
+            P, design.mu, design.C, design.sigma0, state.regulator.Y, state.observer.B_hat, state.regulator.K
+        )
         ref = dense_of(loop, design).certificate_margin(flatten(state), np.asarray(P), float(design.mu))
         np.testing.assert_allclose(ours, ref, rtol=1e-11)
 

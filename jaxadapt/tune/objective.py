@@ -145,7 +145,8 @@ class CostReducer(AbstractReducer):
         u = loop.input(t, state)
         y2 = jnp.sum(y**2)
         f = y2 + o.rho * jnp.sum(u**2)
-        margin = self.certificate(loop.observer.C, loop.regulator.filters.matrices(state.Y), state.B_hat, state.K)
+        K, Y = state.regulator
+        margin = self.certificate(loop.observer.C, loop.regulator.filters.matrices(Y), state.observer.B_hat, K)
         c = jnp.maximum(0.0, -margin)
         b = jnp.maximum(0.0, jnp.max(jnp.abs(y)) - o.barrier_angle) ** 2
         half_dt = jnp.where(acc.count == 0, 0.0, 0.5 * (t - acc.t_prev))
