@@ -84,7 +84,7 @@ from jaxadapt.cache import enable_cache
 enable_cache()
 from jaxadapt.run import run
 from jaxadapt.scenario import load
-print(json.dumps(run(load(sys.argv[1])).summary))
+print(json.dumps(run(load(sys.argv[1])).summary.as_row()))
 """
 
 

@@ -32,7 +32,7 @@ def _simulate(args):
     print(f"simulating {args.scenario} to t1 = {scenario.ts[-1]:g} s ...", flush=True)
     result = run(scenario)
     save_npz(args.out, result, {"A_m": scenario.design.A_m, "G0": scenario.design.G0})
-    s = result.summary
+    s = result.summary.as_row()
     print(
         f"status {s['status']}; final max|y| {s['final_max_abs_y']:.3g}; settling time {s['settling_time']:.3g} s; "
         f"peak |u| {s['peak_abs_u']:.3g}; wrote {args.out}"

@@ -16,13 +16,14 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._types import Array, Bool, Float, Int, Scalar
 from .assemble import Design
 from .closed_loop import ClosedLoop, ClosedLoopState
 from .design import Certificate, solve_lyapunov
 from .engine import AbstractReducer
-from .simulate import OK, Rollout
+from .simulate import OK, STATUSES, Rollout
 
 #: the settling tolerance on max_i |y_i| (rad for the arm)
 SETTLE_TOL = 0.01
@@ -100,6 +101,14 @@ class Summary(NamedTuple):
     final_G_error: Scalar
     t_final: Scalar
     num_steps: Int[Array, ""]
+
+    def as_row(self) -> dict:
+        """{field: value} with the status named ("ok", ...) on the host: Python scalars
+        for one rollout, numpy columns for a batch. The one conversion behind
+        summary.json, rollouts.csv and what the command line prints."""
+        row = {k: np.asarray(v) for k, v in self._asdict().items()}
+        row["status"] = np.array(STATUSES)[row["status"]]
+        return {k: v.item() if v.ndim == 0 else v for k, v in row.items()}
 
 
 def snapshot_index(ts: Float[Array, " T"]) -> Int[Array, ""]:

@@ -29,8 +29,8 @@ def _save(fig, path):
 def transient_window(result, t_end: float) -> float | None:
     """The span worth a zoomed panel: twice the settling time (at least 2 s), rounded
     up to a whole second; None when that is more than a third of the run."""
-    st = result.summary.get("settling_time", math.inf)
-    if st is None or not math.isfinite(st):
+    st = float(result.summary.settling_time)
+    if not math.isfinite(st):
         return None
     window = float(math.ceil(max(2.0, 2.0 * st)))
     return window if window <= t_end / 3 else None

@@ -1,11 +1,10 @@
 """The paper's Section 4 (Figures 3-9) on the project's default design constants."""
 
 import json
+import math
 import sys
 from importlib import resources
 from pathlib import Path
-
-import numpy as np
 
 from . import plots
 from .files import atomic_write
@@ -43,18 +42,14 @@ def reproduce(out, progress=print) -> dict:
         save_npz(out / f"{name}.npz", result, {"A_m": scenario.design.A_m, "G0": scenario.design.G0})
         for fig in figures:
             plots.FIGURES[fig.split("_", 1)[1]](result, scenario, title, out / f"{fig}.png")
-        s = result.summary
+        s = result.summary.as_row()
         summary[name] = {
             "title": title,
             "status": s["status"],
-            "final_abs_q": float(s["final_max_abs_y"]),
-            "settling_time": s["settling_time"] if np.isfinite(s["settling_time"]) else None,
+            "final_abs_q": s["final_max_abs_y"],
+            "settling_time": s["settling_time"] if math.isfinite(s["settling_time"]) else None,
             "peak_abs_u": s["peak_abs_u"],
-            "B_hat_settled": bool(s["B_hat_settled"]),
-            "G_hat_settled": bool(s["G_hat_settled"]),
-            "K_settled": bool(s["K_settled"]),
-            "settled": bool(s["settled"]),
-            "min_certificate_margin": s["min_certificate_margin"],
+            **{k: s[k] for k in ("B_hat_settled", "G_hat_settled", "K_settled", "settled", "min_certificate_margin")},
             "horizon": float(scenario.ts[-1]),
             "random_init": scenario.config["random_init"] if "random" in name else None,
             "warnings": list(scenario.warnings),  # e.g. K0 <= ||k*|| (docs/design.md); also printed on stderr

@@ -8,9 +8,9 @@ import numpy as np
 from .assemble import initial_state, make_loop
 from .cache import cacheable_checks
 from .files import write_npz
-from .metrics import summarise_trace, trace_fn
+from .metrics import Summary, summarise_trace, trace_fn
 from .scenario import Scenario
-from .simulate import Rollout, simulate, status_name
+from .simulate import Rollout, simulate
 
 
 @eqx.filter_jit
@@ -27,12 +27,13 @@ def _solve(plant, design, initial, ts, integrator, truth):
 
 
 class Result(eqx.Module):
-    """One scenario's rollout, its signals and its summary (numpy, host side)."""
+    """One scenario's rollout, its signals and its summary (numpy, host side;
+    `summary.as_row()` names the status)."""
 
     rollout: Rollout
     signals: dict
     margin: np.ndarray
-    summary: dict
+    summary: Summary
 
 
 def run(scenario: Scenario) -> Result:
@@ -41,9 +42,7 @@ def run(scenario: Scenario) -> Result:
         rollout, sig, margin, summary = _solve(
             scenario.plant, scenario.design, scenario.initial, scenario.ts, scenario.integrator, scenario.truth
         )
-    summary = {k: v.item() for k, v in jax.device_get(summary)._asdict().items()}
-    summary["status"] = status_name(summary["status"])
-    return Result(jax.device_get(rollout), jax.device_get(sig), np.asarray(margin), summary)
+    return Result(jax.device_get(rollout), jax.device_get(sig), np.asarray(margin), jax.device_get(summary))
 
 
 def save_npz(path, result: Result, loop_matrices) -> None:
@@ -61,7 +60,7 @@ def save_npz(path, result: Result, loop_matrices) -> None:
         "K": r.states.regulator.K[keep],
         "plant_state": r.states.plant[keep],
         "certificate_margin": result.margin[keep],
-        "status": np.array(result.summary["status"]),
+        "status": np.array(result.summary.as_row()["status"]),
         "t_final": np.array(float(r.t_final)),
         **{k: np.asarray(v) for k, v in loop_matrices.items()},
     }

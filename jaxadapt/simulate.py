@@ -254,7 +254,3 @@ def save_times(t1: float, save_dt: float, t0: float = 0.0) -> np.ndarray:
     if t1 - ts[-1] > 1e-9 * max(1.0, t1):
         ts = np.append(ts, t1)
     return ts
-
-
-def status_name(status) -> str:
-    return str(Status(int(status)))

@@ -1,6 +1,6 @@
 """The docs say what the code does (issue 9, 7): the README's Python snippet
 prints "ok"; K0 <= ||k*|| is accepted with a warning that the outputs record;
-statuses are named values; the test command uses every core."""
+statuses are named values (a rollout's and a summary's); the test command uses every core."""
 
 import re
 import subprocess
@@ -14,6 +14,7 @@ import pytest
 
 import jaxadapt
 from jaxadapt import cli
+from jaxadapt.metrics import Summary
 from jaxadapt.scenario import from_dict
 from jaxadapt.simulate import Status
 
@@ -49,6 +50,16 @@ def test_status_is_named_on_the_host_and_an_int_under_jit():
     batch = jax.jit(lambda r: r.status)(rollout(jnp.asarray([0, 1, 2])))
     assert jnp.issubdtype(batch.dtype, jnp.integer)  # inside jit it stays an int array
     assert list(rollout(batch).status_name) == ["ok", "diverged", "max_steps"]
+
+
+def test_summary_as_row_names_the_status_and_gives_plain_values():
+    fields = Summary._fields
+    one = Summary(*[np.float64(0.5)] * len(fields))._replace(status=np.int32(1), settled=np.bool_(1))
+    row = one.as_row()
+    assert list(row) == list(fields) and row["status"] == "diverged" and row["settled"] is True
+    assert all(type(v) in (str, bool, float) for v in row.values())
+    batch = Summary(*[np.zeros(3)] * len(fields))._replace(status=np.array([2, 0, 1]))
+    assert list(batch.as_row()["status"]) == ["max_steps", "ok", "diverged"]
 
 
 def test_k0_not_above_kstar_warns():

@@ -27,7 +27,7 @@ def _result(t1=150.0, settling=4.4, dt=0.05):
             states=SimpleNamespace(observer=SimpleNamespace(B_hat=B, G_hat=G), regulator=SimpleNamespace(K=K)),
         ),
         signals={"y": y, "u": 10 * y},
-        summary={"settling_time": settling},
+        summary=SimpleNamespace(settling_time=settling),
     )
 
 

@@ -204,7 +204,7 @@ def test_unstable_sample_is_data_and_rows_match_single_runs(tmp_path):
     for j in range(len(rows["index"])):
         controller, i = rows["controller"][j], int(rows["index"][j])
         text = sample_scenario_toml(case, controller, draw(case.sampler, case.scenario, spec.seed, i))
-        single = run(from_dict(tomllib.loads(text))).summary
+        single = run(from_dict(tomllib.loads(text))).summary.as_row()
         assert single["status"] == rows["status"][j]
         fell = single["status"] == "diverged"
         step = single["t_final"] / single["num_steps"]

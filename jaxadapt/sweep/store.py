@@ -30,7 +30,7 @@ import numpy as np
 from .. import __version__
 from ..errors import ResumeError
 from ..files import atomic_write, npz_bytes, remove_stale_temporaries, sha256_file, write_bytes
-from ..simulate import STATUSES
+from ..metrics import Summary
 from .spec import SweepSpec
 
 MANIFEST = "manifest.json"
@@ -281,8 +281,8 @@ class Store:
             c["seed"] = np.full(stop - start, self.spec.seed)
             parts.append(c)
         names = columns(self.spec)
-        cols = {key: np.concatenate([p[key] for p in parts]) for key in names if key != "status"}
-        cols["status"] = np.array(STATUSES)[np.concatenate([p["status"] for p in parts])]
+        cols = {key: np.concatenate([p[key] for p in parts]) for key in names}
+        cols.update(Summary(**{key: cols[key] for key in Summary._fields}).as_row())
         return {key: cols[key] for key in names}
 
     def write_table(self, rows: dict) -> Path:
