@@ -58,3 +58,20 @@ def test_reduced_filters_are_the_full_filters():
     red, full = reduced_against_full(paper_scenario().design.A_m, 4.0)
     # integrator accuracy at rtol 1e-12 over 4 s; a wrong coefficient gives O(1) errors
     np.testing.assert_allclose(red, full, rtol=1e-9, atol=1e-9)
+
+
+def test_state_leaves_keep_the_flat_order():
+    """Each component owns its part, and the leaves stay plant, x_hat, B_hat, G_hat,
+    X, K, Y: the order the batch engine's golden rows and benchmarks/numpy_model.py
+    rely on. The filters start at zero, as (8) and (15) require."""
+    design, plant = random_linear_design(4, 2, seed=3)
+    loop = make_loop(plant, design)
+    s = random_state(loop, jax.random.PRNGKey(0))
+    (o, r) = s.observer, s.regulator
+    expected = [s.plant, o.x_hat, o.B_hat, o.G_hat, o.X, r.K, r.Y]
+    assert all(a is b for a, b in zip(jax.tree_util.tree_leaves(s), expected, strict=True))
+    assert jax.tree_util.tree_structure(loop.vector_field(0.0, s)) == jax.tree_util.tree_structure(s)
+    s0 = loop.init(jnp.ones(4), jnp.ones(4), jnp.ones((4, 2)), jnp.ones((4, 2)), jnp.ones((2, 4)))
+    shapes = [(4,), (4,), (4, 2), (4, 2), (4, 4, 4), (2, 4), (4, 4, 4)]
+    assert [x.shape for x in jax.tree_util.tree_leaves(s0)] == shapes
+    assert not jnp.any(s0.observer.X) and not jnp.any(s0.regulator.Y)
