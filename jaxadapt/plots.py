@@ -29,8 +29,8 @@ def _save(fig, path):
 def transient_window(result, t_end: float) -> float | None:
     """The span worth a zoomed panel: twice the settling time (at least 2 s), rounded
     up to a whole second; None when that is more than a third of the run."""
-    st = result.summary.get("settling_time", math.inf)
-    if st is None or not math.isfinite(st):
+    st = float(result.summary.settling_time)
+    if not math.isfinite(st):
         return None
     window = float(math.ceil(max(2.0, 2.0 * st)))
     return window if window <= t_end / 3 else None
@@ -84,10 +84,10 @@ def parameters_gains(result, scenario, title, path):
     one row per matrix; the legend names each entry [i, j] (1-based) with its
     initial and final values."""
     t, keep = _valid(result)
-    st = result.rollout.states
+    obs, reg = result.rollout.states.observer, result.rollout.states.regulator
     fig, axes = _panels(result, t, 3, 2.8)
     names = {"B_hat": r"$\hat B$", "G_hat": r"$\hat G$", "K": "$K$"}
-    for row, (name, x) in zip(axes, (("B_hat", st.B_hat), ("G_hat", st.G_hat), ("K", st.K))):
+    for row, (name, x) in zip(axes, (("B_hat", obs.B_hat), ("G_hat", obs.G_hat), ("K", reg.K))):
         x = np.asarray(x)[keep]
         shape = x.shape[1:]
         x = x.reshape(len(t), -1)
