@@ -1,4 +1,5 @@
-"""jax.grad through a rollout matches central finite differences."""
+"""jax.grad through a rollout (diffrax's adaptive solver, the default adjoint) matches
+central finite differences."""
 
 import dataclasses
 
@@ -6,7 +7,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 from helpers import cached_jit, paper_scenario
 
 from jaxadapt import Integrator, initial_state, make_loop, simulate
@@ -18,20 +18,21 @@ def _rollout_loss(r):
     return jnp.sum(0.5 * (y2[1:] + y2[:-1]) * jnp.diff(r.ts)) + 1e-4 * jnp.sum(r.final.regulator.K**2)
 
 
-def _value_and_grad(integrator=Integrator(solver="rk4", dt=0.005)):
+def _value_and_grad():
     """The loss and its gradient w.r.t. (sigma0, K0, A_m) under the continuous switch,
-    one compiled program (compilation, not integration, is what the test spends):
-    the finite differences take its value. The hard switch's zero K0 derivative is a
-    property of the vector field (tests/test_switching.py)."""
+    in one compiled program (tracing reverse mode through diffrax, not integrating, is
+    what the test spends): the finite differences take its value. The hard switch's
+    zero K0 derivative is a property of the vector field (tests/test_switching.py);
+    the fixed-step engine's gradient is tested in tests/test_tune.py."""
     sc = paper_scenario("fig6_7")
     base = sc.design
-    ts = jnp.linspace(0.0, 2.0, 101)
+    ts = jnp.linspace(0.0, 1.0, 51)
 
     def loss(sigma0, K0, A_m):
         design = eqx.tree_at(lambda d: (d.sigma0, d.K0, d.A_m), base, (sigma0, K0, A_m))
         design = dataclasses.replace(design, switch="continuous", realisation="reduced")  # compiles faster than "full"
         loop = make_loop(sc.plant, design)
-        r = simulate(loop, initial_state(loop, sc.initial), ts, integrator)
+        r = simulate(loop, initial_state(loop, sc.initial), ts, Integrator(rtol=1e-11, atol=1e-12))
         return _rollout_loss(r)
 
     # sigma is active: ||k(0)|| ~ 229 sits inside the continuous ramp [K0, 2 K0]
@@ -64,23 +65,3 @@ def test_grad_matches_finite_differences():
         fd = _central(loss, args, i, index, h)
         assert abs(float(g)) > 1e-8, (i, index)  # a real, nonzero sensitivity
         np.testing.assert_allclose(g, fd, rtol=1e-4, err_msg=f"argument {i} entry {index}")
-
-
-@pytest.mark.parametrize("realisation", ["reduced"])
-def test_grad_through_adaptive_solver(realisation):
-    """Reverse mode through the adaptive solver agrees with finite differences too."""
-    sc = paper_scenario("fig6_7")
-    ts = jnp.linspace(0.0, 1.0, 51)
-
-    def loss(sigma0):
-        design = eqx.tree_at(lambda d: (d.sigma0, d.K0), sc.design, (sigma0, jnp.asarray(150.0)))
-        design = dataclasses.replace(design, realisation=realisation)
-        loop = make_loop(sc.plant, design)
-        r = simulate(loop, initial_state(loop, sc.initial), ts, Integrator(rtol=1e-11, atol=1e-12))
-        return _rollout_loss(r)
-
-    value_and_grad = cached_jit(jax.value_and_grad(loss))  # one program for the gradient and the differences
-    s = jnp.asarray(0.5)
-    g = value_and_grad(s)[1]
-    fd = (value_and_grad(s + 1e-4)[0] - value_and_grad(s - 1e-4)[0]) / 2e-4
-    np.testing.assert_allclose(g, fd, rtol=1e-4)

@@ -8,7 +8,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import dense_of, paper_scenario, random_state
-from jax.flatten_util import ravel_pytree
 from reference import flatten
 
 from jaxadapt import from_dict, make_loop
@@ -40,23 +39,22 @@ def test_hard_switch_has_no_K0_derivative_but_continuous_does():
     def field_dK0(switch, state):
         def f(K0):
             design = dataclasses.replace(eqx.tree_at(lambda d: d.K0, sc.design, K0), switch=switch)
-            return ravel_pytree(make_loop(sc.plant, design).vector_field(0.0, state))[0]
+            return make_loop(sc.plant, design).vector_field(0.0, state)
 
-        return jax.jacfwd(f)(jnp.asarray(150.0))
+        return jax.jacfwd(f)(jnp.asarray(150.0))  # d/dK0 of every state derivative
 
     loop = make_loop(sc.plant, sc.design)
     for i in range(3):
         state = random_state(loop, jax.random.PRNGKey(i))
         # ||k|| on the continuous ramp [K0, 2 K0]: both rules have sigma switched on
-        state = state._replace(K=state.K * 225.0 / jnp.linalg.norm(state.K))
+        K = state.regulator.K * 225.0 / jnp.linalg.norm(state.regulator.K)
+        state = state._replace(regulator=state.regulator._replace(K=K))
         hard, cont = field_dK0("hard", state), field_dK0("continuous", state)
-        assert np.all(hard == 0.0)
-        assert np.max(np.abs(cont)) > 1e-6
-        # the K-rows alone move: sigma K is the only K0 term
-        K_rows = np.zeros(cont.shape, bool)
-        sizes = [x.size for x in state]
-        K_rows[sum(sizes[:5]) : sum(sizes[:6])] = True
-        assert np.all(cont[~K_rows] == 0.0) and np.all(cont[K_rows] != 0.0)
+        assert all(np.all(leaf == 0.0) for leaf in jax.tree_util.tree_leaves(hard))
+        # continuous: only K' moves (sigma K is the one K0 term), every entry of it
+        assert np.all(cont.regulator.K != 0.0) and np.max(np.abs(cont.regulator.K)) > 1e-6
+        others = cont._replace(regulator=cont.regulator._replace(K=jnp.zeros_like(K)))
+        assert all(np.all(leaf == 0.0) for leaf in jax.tree_util.tree_leaves(others))
 
 
 def test_off_drops_sigma_and_keeps_the_gradient_law():
