@@ -288,7 +288,7 @@ def from_dict(raw: dict) -> Scenario:
     except ValueError as e:
         raise ScenarioError(f"[plant] {e}") from None
     plant_state = np.asarray(cls.initial_state(values), dtype=float)
-    model = cls.nominal(values)  # the designer's model (the arm: L = M = 1), or None
+    model = cls.nominal(values, A, C)  # the designer's model (the arm: L = M = 1), or None
     nominal = None if model is None else plant_truth(model, A, C)
     if nominal is not None and not all(np.all(np.isfinite(np.asarray(x))) for x in nominal):
         known = ", ".join(f.name for f in cls.parameters if not f.uncertain)

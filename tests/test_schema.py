@@ -20,7 +20,7 @@ from jaxadapt.tune.config import TuneFile
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = [
     *((ScenarioFile, p) for p in sorted((ROOT / "jaxadapt" / "scenarios").glob("*.toml"))),
-    *((TuneFile if p.name == "tune.toml" else SweepFile, p) for p in sorted((ROOT / "sweeps").glob("*.toml"))),
+    *((TuneFile if p.name.startswith("tune") else SweepFile, p) for p in sorted((ROOT / "sweeps").glob("*.toml"))),
 ]
 
 

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxadapt.design import certificate_margin, place_observer_poles, spr_pair
+from jaxadapt.design import certificate_margin, matching_gain, place_observer_poles, spr_pair
 from jaxadapt.errors import TuneFileError
 from jaxadapt.scenario import load
 from jaxadapt.tune import cli
@@ -444,6 +444,31 @@ def test_shipped_tune_file_loads():
     p = load_problem(ROOT / "sweeps" / "tune.toml")
     assert p.config["validate"]["size"] > p.config["batch"]["size"]
     assert p.config["validate"]["seed"] != p.config["batch"]["seed"]
+
+
+def test_linear_plant_tunes_in_its_output_coordinates():
+    """A linear plant of form (2) declares x = T (y, y') (C T = [I 0], C A_p T = [0 I]),
+    so that the per-output reference model of any reference poles is matched by its
+    nominal model: the tuned map's A_m always has a K* (residual 0), and the defaults
+    reproduce the base scenario."""
+    p = load_problem(ROOT / "sweeps" / "tune_linear.toml")
+    assert p.base.plant.kind == "linear"
+    G, B, T = (np.asarray(x) for x in p.base.nominal)
+    d = p.base.design
+    A_p, C, m = np.asarray(d.A) + G @ np.asarray(d.C), np.asarray(d.C), 2
+    np.testing.assert_allclose(C @ T, np.eye(2 * m)[:m], atol=1e-12)
+    np.testing.assert_allclose(C @ A_p @ T, np.eye(2 * m)[m:], atol=1e-12)
+    design = p.tunable.design()
+    np.testing.assert_allclose(design.A_m, d.A_m, atol=1e-9)
+    np.testing.assert_allclose(p.tunable.initial_gain(), p.base.initial.K, rtol=1e-9, atol=1e-9)
+    for seed in range(5):  # random reference poles: matchable, and Hurwitz with those poles
+        raw = p.tunable.reference_poles + jax.random.normal(jax.random.PRNGKey(seed), (4,))
+        t = eqx.tree_at(lambda t: t.reference_poles, p.tunable, raw)
+        A_m = np.asarray(t.A_m())
+        K, residual = matching_gain(d.A, d.C, G, B, A_m)
+        assert float(residual) < 1e-9 * np.linalg.norm(A_m)
+        poles = np.sort_complex(np.linalg.eigvals(A_m))
+        np.testing.assert_allclose(poles, np.sort_complex(np.asarray(t.reference_pole_values())), rtol=1e-6)
 
 
 @pytest.mark.parametrize("damage", ["zeroed", "bit-flipped", "truncated", "emptied"])

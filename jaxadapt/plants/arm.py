@@ -47,7 +47,7 @@ class AbstractArm(AbstractPlant):
         return state[: cls.size[1]]
 
     @classmethod
-    def nominal(cls, values):
+    def nominal(cls, values, A, C):
         return cls(**{f.name: f.default if f.uncertain else values[f.name] for f in cls.parameters})
 
     def at_rest(self, state):

@@ -94,7 +94,9 @@ class AbstractPlant(eqx.Module):
         """(A_p, B_p, C_p) at the operating point the scheme regulates to."""
 
     def truth(self, A: Float[Array, "n n"], C: Float[Array, "m n"]) -> tuple:
-        """(G, B, T): the linearisation in the observer's form (2), x = T x_p."""
+        """(G, B, T): the linearisation in the observer's form (2), and the coordinates
+        x = T (y, y') of the outputs and their rates, in which a reference model is
+        written per output (an arm's physical state (q, q'))."""
         from ..design import to_observer_form
 
         return to_observer_form(*self.linearisation(), A, C)
@@ -125,7 +127,7 @@ class AbstractPlant(eqx.Module):
         return state
 
     @classmethod
-    def nominal(cls, values: dict) -> "AbstractPlant | None":
+    def nominal(cls, values: dict, A: Float[Array, "n n"], C: Float[Array, "m n"]) -> "AbstractPlant | None":
         """The designer's model: the uncertain parameters at their defaults, the rest
         as given. None when the designer has no model (initial estimates are then zero)."""
         return None

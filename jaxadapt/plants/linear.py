@@ -12,7 +12,9 @@ from .base import AbstractPlant, Field
 class LinearPlant(AbstractPlant):
     """x' = (A + G C) x + B u, y = C x: form (2) with the observer's (A, C).
 
-    A sweep scales every entry of G and B by its own U(1 - p, 1 + p) and samples x(0)."""
+    The file's G and B are also the designer's model (`nominal`): a sweep scales every
+    entry of them by its own U(1 - p, 1 + p) and samples x(0), and tuning trains
+    around them."""
 
     A: Float[Array, "n n"] = eqx.field(converter=jnp.asarray)
     C: Float[Array, "m n"] = eqx.field(converter=jnp.asarray)
@@ -46,6 +48,10 @@ class LinearPlant(AbstractPlant):
     def build(cls, values, A, C):
         return cls(A, C, values["G"], values["B"])
 
+    @classmethod
+    def nominal(cls, values, A, C):
+        return cls.build(values, A, C)
+
     def vector_field(self, state, u):
         return (self.A + self.G @ self.C) @ state + self.B @ u
 
@@ -56,7 +62,13 @@ class LinearPlant(AbstractPlant):
         return self.A + self.G @ self.C, self.B, self.C
 
     def truth(self, A, C):
-        return self.G, self.B, jnp.eye(self.A.shape[0], dtype=self.A.dtype)
+        """T = [C; C (A + G C)]^-1 when n = 2 m (then x = T (y, y') wherever C B = 0, as
+        for an arm's linearisation), else the identity."""
+        n, m = self.A.shape[0], self.C.shape[0]
+        if n != 2 * m:
+            return self.G, self.B, jnp.eye(n, dtype=self.A.dtype)
+        A_p = self.A + self.G @ self.C
+        return self.G, self.B, jnp.linalg.inv(jnp.concatenate([self.C, self.C @ A_p]))
 
     @classmethod
     def initial_state(cls, values):

@@ -229,9 +229,7 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     except ScenarioError as e:
         raise ScenarioError(f"[problem] base: {e}") from None
     if base.nominal is None:
-        raise ScenarioError(
-            f"[problem] base: tuning needs a plant with a nominal model (an arm), not kind {base.plant.kind!r}"
-        )
+        raise ScenarioError(f"[problem] base: tuning needs a plant with a nominal model, not kind {base.plant.kind!r}")
     try:
         check_output_matrix(base.design.C)
     except ValueError as e:
