@@ -44,11 +44,25 @@ settings.register_profile("full", max_examples=2000, **_common)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
-#: modules that start subprocesses of their own (two to three processes on two cores):
-#: run first, so that the other worker's in-process tests fill the gaps instead of the
-#: suite ending on them alone
-FIRST = ("test_sweep_multihost.py",)
+#: the modules in the order the workers take them: the one that starts subprocesses of its
+#: own (three processes on two cores) first, then the heaviest (measured: compile and
+#: tracing), so that pytest-xdist's whole-module scheduling ends with the light ones
+#: filling the gaps (longest first) instead of one worker finishing a heavy module alone
+FIRST = (
+    "test_sweep_multihost.py",
+    "test_engine.py",
+    "test_sweep.py",
+    "test_unroll.py",
+    "test_adjoint.py",
+    "test_tune.py",
+    "test_docs.py",
+    "test_grad.py",
+    "test_cli_errors.py",
+    "test_cli.py",
+    "test_three_link_arm.py",
+)
 
 
 def pytest_collection_modifyitems(items):
-    items.sort(key=lambda item: item.path.name not in FIRST)  # stable: the rest keep their order
+    rank = {name: i for i, name in enumerate(FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(FIRST)))  # stable: the rest keep their order
