@@ -63,12 +63,14 @@ class LinearPlant(AbstractPlant):
 
     def truth(self, A, C):
         """T = [C; C (A + G C)]^-1 when n = 2 m (then x = T (y, y') wherever C B = 0, as
-        for an arm's linearisation), else the identity."""
+        for an arm's linearisation), else the identity. pinv: finite also where that
+        matrix is singular (then no reference poles reproduce a base's A_m, and tuning
+        says so)."""
         n, m = self.A.shape[0], self.C.shape[0]
         if n != 2 * m:
             return self.G, self.B, jnp.eye(n, dtype=self.A.dtype)
         A_p = self.A + self.G @ self.C
-        return self.G, self.B, jnp.linalg.inv(jnp.concatenate([self.C, self.C @ A_p]))
+        return self.G, self.B, jnp.linalg.pinv(jnp.concatenate([self.C, self.C @ A_p]))
 
     @classmethod
     def initial_state(cls, values):
