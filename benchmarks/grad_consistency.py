@@ -62,7 +62,7 @@ def main(argv=None) -> int:
             batch = make_batch(problem.sampler, problem.base, problem.config["batch"]["seed"], idx)
             _, parts, g = loss_and_grad(params, static, batch, ts, problem.integrator, problem.objective)
             grads.append(np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(g)]))
-            fallen.append(float(np.mean(np.asarray(parts["status"]) != 0)))
+            fallen.append(float(np.mean(np.asarray(parts.status) != 0)))
         G = np.stack(grads)
         norms = np.linalg.norm(G, axis=1)
         U = G / norms[:, None]

@@ -207,13 +207,13 @@ def test_fallen_rollouts_fold_only_states_within_the_limits(problem):
     )
     batch = make_batch(shipped, problem.base, 1, jnp.array([372, 337, 0]))
     loss, parts, grads = _evaluate(problem, problem.tunable, batch)
-    assert parts["status"][0] != 0 and parts["final_max_abs_y"][0] > 1e6  # the case at issue is in the batch
+    assert parts.status[0] != 0 and parts.final_max_abs_y[0] > 1e6  # the case at issue is in the batch
     integ = problem.integrator
     n, m = problem.base.design.A.shape[0], problem.base.design.C.shape[0]
     # y'y + rho u'u for states within |y| <= y_max and |x| <= state_max (u = -K x_hat)
     bound = m * integ.y_max**2 + float(problem.objective.rho) * m * (n * integ.state_max**2) ** 2
-    assert np.all(parts["track"] <= parts["t_final"] * bound)
-    assert np.isfinite(parts["certificate"]).all()
+    assert np.all(parts.track <= parts.t_final * bound)
+    assert np.isfinite(parts.certificate).all()
     objective = problem.objective
     cap = float(objective.cost_cap)
     assert np.isfinite(loss) and loss <= cap + float(objective.fall_weight) + float(objective.certificate_weight) * cap
@@ -224,7 +224,7 @@ def test_gradient_matches_central_differences(problem, batch):
     """Every trained leaf, along a random direction, to 1e-4 relative (float64)."""
     tunable = _off_default(problem)
     loss, parts, grads = _evaluate(problem, tunable, batch)
-    assert np.all(parts["status"] == 0)
+    assert np.all(parts.status == 0)
     assert np.isfinite(loss)
     h = 1e-5
     keys = jax.random.split(jax.random.PRNGKey(11), len(LEAVES))
@@ -253,13 +253,13 @@ def test_gradient_with_a_falling_rollout_matches_central_differences(problem, ba
         lambda o: o.barrier_weight, problem.objective, jnp.full_like(problem.objective.barrier_weight, barrier_weight)
     )
     loss, parts, grads = _evaluate(problem, tunable, fell, objective)
-    assert list(parts["status"]) == [1, 0, 0] and parts["t_final"][0] < 1.45 and parts["fall"][0] > 0
+    assert list(parts.status) == [1, 0, 0] and parts.t_final[0] < 1.45 and parts.fall[0] > 0
     # only the rollout past barrier_angle = 1 rad pays the barrier, at most (pi - 1)^2 t_f / T
-    assert parts["barrier"][0] > 0 and np.all(parts["barrier"][1:] == 0)
-    assert parts["barrier"][0] <= (np.pi - 1) ** 2 * parts["t_final"][0] / 1.5
+    assert parts.barrier[0] > 0 and np.all(parts.barrier[1:] == 0)
+    assert parts.barrier[0] <= (np.pi - 1) ** 2 * parts.t_final[0] / 1.5
     if barrier_weight:
         plain = _evaluate(problem, tunable, fell)
-        assert loss == pytest.approx(plain[0] + barrier_weight * parts["barrier"][0] / 3, rel=1e-12)
+        assert loss == pytest.approx(plain[0] + barrier_weight * parts.barrier[0] / 3, rel=1e-12)
     h = 1e-5
     for name in ("observer_poles", "reference_poles", "gamma_k", "K_offset"):
         leaf = getattr(tunable, name)
@@ -277,7 +277,7 @@ def test_certificate_is_the_only_channel_of_Q_and_mu(problem, batch):
     tunable = _off_default(problem)
     obj = problem.objective
     _, parts, on = _evaluate(problem, tunable, batch)
-    assert np.all(parts["certificate"] > 0)  # the margin is violated along these rollouts
+    assert np.all(parts.certificate > 0)  # the margin is violated along these rollouts
     _, _, off = _evaluate(
         problem, tunable, batch, eqx.tree_at(lambda o: o.certificate_weight, obj, jnp.zeros((), float))
     )
@@ -291,7 +291,7 @@ def test_certificate_is_the_only_channel_of_Q_and_mu(problem, batch):
         initial=batch.initial._replace(plant=1e-9 * batch.initial.plant, x_hat=1e-9 * batch.initial.x_hat)
     )
     _, parts, held = _evaluate(problem, tunable, tiny)
-    assert np.all(parts["certificate"] == 0)
+    assert np.all(parts.certificate == 0)
     for name in ("Q", "mu"):
         assert float(jnp.max(jnp.abs(getattr(held, name)))) == 0.0, name
 

@@ -124,6 +124,21 @@ class CostAccumulator(NamedTuple):
     settle: Scalar  # sum over the settle window of z / (1 + z)
 
 
+class CostParts(NamedTuple):
+    """One rollout's training cost J and its parts (docs/tuning.md), with how it ended."""
+
+    cost: Scalar  # J = S(J_track + settle_weight J_settle) + fall_weight J_fall + barrier_weight J_barrier
+    track: Scalar
+    settle: Scalar
+    fall: Scalar
+    barrier: Scalar
+    certificate: Scalar  # J_cert, per unit time
+    status: Int[Array, ""]
+    t_final: Scalar
+    final_max_abs_y: Scalar
+    num_steps: Int[Array, ""]
+
+
 class CostReducer(AbstractReducer):
     """The objective's parts (module docstring) folded over the saved times, as the
     engine integrates (`jaxadapt.engine`): trapezoids for J_track and J_cert, the
@@ -164,7 +179,7 @@ class CostReducer(AbstractReducer):
             settle=acc.settle + jnp.where(in_window, z / (1 + z), 0.0),
         )
 
-    def finish(self, loop, ts, acc: CostAccumulator, final, status, t_final, num_steps, truth=None) -> dict:
+    def finish(self, loop, ts, acc: CostAccumulator, final, status, t_final, num_steps, truth=None) -> CostParts:
         """The parts of the cost: saved times after a fall count 1 in J_settle."""
         o = self.objective
         horizon = ts[-1] - ts[0]
@@ -173,18 +188,18 @@ class CostReducer(AbstractReducer):
         fall = jnp.where(status == OK, 0.0, (ts[-1] - t_final) / horizon)
         barrier = acc.barrier / horizon
         cost = o.saturate(acc.track + o.settle_weight * settle) + o.fall_weight * fall + o.barrier_weight * barrier
-        return {
-            "cost": cost,
-            "track": acc.track,
-            "settle": settle,
-            "fall": fall,
-            "barrier": barrier,
-            "certificate": acc.certificate / horizon,
-            "status": status,
-            "t_final": t_final,
-            "final_max_abs_y": jnp.max(jnp.abs(loop.plant.output(final.plant))),
-            "num_steps": num_steps,
-        }
+        return CostParts(
+            cost=cost,
+            track=acc.track,
+            settle=settle,
+            fall=fall,
+            barrier=barrier,
+            certificate=acc.certificate / horizon,
+            status=status,
+            t_final=t_final,
+            final_max_abs_y=jnp.max(jnp.abs(loop.plant.output(final.plant))),
+            num_steps=num_steps,
+        )
 
 
 def cost_reducer(design: Design, ts, objective: Objective) -> CostReducer:
@@ -247,5 +262,5 @@ def batch_loss(
     zero weight the term is dropped (not 0 x inf = NaN)."""
     parts = _rollouts(tunable, batch, ts, integrator, lambda d: cost_reducer(d, ts, objective), switch)
     w = objective.certificate_weight
-    penalty = jnp.where(w > 0, w * jnp.mean(objective.saturate(parts["certificate"])), 0.0)
-    return aggregate(parts["cost"], objective.cvar_alpha) + penalty, parts
+    penalty = jnp.where(w > 0, w * jnp.mean(objective.saturate(parts.certificate)), 0.0)
+    return aggregate(parts.cost, objective.cvar_alpha) + penalty, parts

@@ -29,7 +29,7 @@ import optax
 from ..errors import CheckpointError
 from ..files import atomic_write, npz_bytes, rotate_write, set_aside
 from .config import Problem
-from .objective import batch_loss, make_batch
+from .objective import CostParts, batch_loss, make_batch
 from .params import Tunable
 
 CHECKPOINT = "checkpoint.npz"
@@ -111,13 +111,13 @@ def _abscissa(M) -> float:
     return float(np.max(np.linalg.eigvals(np.asarray(M)).real))
 
 
-def batch_summary(parts: dict) -> dict:
+def batch_summary(parts: CostParts) -> dict:
     """Batch means of the per-rollout parts (host arrays), for history.csv."""
     return {
-        "mean_cost": float(np.mean(parts["cost"])),
-        "fallen": float(np.mean(parts["status"] != 0)),
-        "near_zero": float(np.mean((parts["status"] == 0) & (parts["final_max_abs_y"] < 0.01))),
-        "certificate": float(np.mean(parts["certificate"])),
+        "mean_cost": float(np.mean(parts.cost)),
+        "fallen": float(np.mean(parts.status != 0)),
+        "near_zero": float(np.mean((parts.status == 0) & (parts.final_max_abs_y < 0.01))),
+        "certificate": float(np.mean(parts.certificate)),
     }
 
 

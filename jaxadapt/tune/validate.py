@@ -56,7 +56,7 @@ def _rollouts(design, plants, initials, ts: tuple, integrator, objective, lanes:
         "settling_time": s.settling_time,
         "peak_abs_u": s.peak_abs_u,
         "num_steps": s.num_steps,
-        "J": c["cost"],
+        "J": c.cost,
     }
 
 
