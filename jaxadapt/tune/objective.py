@@ -42,7 +42,7 @@ import numpy as np
 from .._types import Array, Float, Int, Scalar
 from ..assemble import Design, Initial, initial_state, make_loop
 from ..design import Certificate
-from ..engine import AbstractReducer, finish_batch, plant_axes, simulate_batch, simulate_lockstep
+from ..engine import AbstractReducer, finish_batch, plant_axes, reduce_batch, simulate_lockstep
 from ..metrics import certificate
 from ..simulate import OK, Integrator
 from ..sweep.samplers import Sampler, draw_batch
@@ -218,20 +218,9 @@ def _rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reduce
     state0 = jax.vmap(lambda i: initial_state(loop, i))(batch.initial._replace(K=K))
     reducer = reducer_fn(design)
     ts = np.asarray(ts)
-    if integrator.dt is not None:
-        r = simulate_lockstep(loop, state0, ts, integrator, reducer, loop_axes=axes, layout=integrator.batching)
-    else:
-        r = simulate_batch(
-            loop,
-            state0,
-            float(ts[-1]),
-            integrator,
-            t0=float(ts[0]),
-            loop_axes=axes,
-            lanes=lanes,
-            reducer=reducer,
-            ts=ts,
-        )
+    if integrator.dt is None:
+        return reduce_batch(loop, state0, ts, integrator, reducer, lanes=lanes)
+    r = simulate_lockstep(loop, state0, ts, integrator, reducer, loop_axes=axes, layout=integrator.batching)
     return finish_batch(loop, r, reducer, ts, loop_axes=axes)
 
 
