@@ -230,19 +230,32 @@ def bench_tune(quick: bool, work: Path) -> dict:
     raw["validate"]["chunk"] = 64
     raw["validate"]["switches"] = ["continuous"]
     path = write_toml(raw, work / "tune.toml")
-    r = run_command(
-        ["tune", str(path), "--out", str(work / "tune-out")], {"JAXADAPT_CACHE_DIR": str(work / "cache-tune")}
-    )
     import csv
 
-    hist = list(csv.DictReader(open(work / "tune-out" / "history.csv")))
-    secs = [float(h["seconds"]) for h in hist]
+    rows = []
+    for devices in (1, os.cpu_count() or 1):  # the batch's blocks on one core, then on all
+        folder = work / f"tune-out-{devices}"
+        r = run_command(
+            ["tune", str(path), "--out", str(folder), "--devices", str(devices)],
+            {"JAXADAPT_CACHE_DIR": str(work / "cache-tune")},
+        )
+        secs = [float(h["seconds"]) for h in csv.DictReader(open(folder / "history.csv"))]
+        rows.append(
+            {
+                "devices": devices,
+                "seconds_per_iteration": secs,
+                "steady_s": min(secs[1:]) if len(secs) > 1 else secs[0],
+                "command_wall_s": r["wall_s"],
+                "loss": [float(h["loss"]) for h in csv.DictReader(open(folder / "history.csv"))],
+            }
+        )
+        print(f"tune, {devices} device(s): steady {rows[-1]['steady_s']:.1f} s per iteration", flush=True)
     return {
         "batch": raw["batch"]["size"],
-        "iterations": len(secs),
-        "seconds_per_iteration": secs,
-        "steady_s": min(secs[1:]) if len(secs) > 1 else secs[0],
-        "command_wall_s": r["wall_s"],
+        "iterations": raw["optimizer"]["iterations"],
+        "rows": rows,
+        "same_losses": rows[0]["loss"] == rows[-1]["loss"],
+        "speedup": rows[0]["steady_s"] / rows[-1]["steady_s"],
     }
 
 
@@ -306,9 +319,21 @@ def markdown(res: dict) -> str:
         lines += [
             "## `jaxadapt tune`",
             "",
-            f"Batch {t['batch']}: seconds per iteration "
-            f"{', '.join(f'{x:.1f}' for x in t['seconds_per_iteration'])} (the first compiles); "
-            f"steady {t['steady_s']:.1f} s per iteration.",
+            f"Batch {t['batch']}, {t['iterations']} iterations, the batch's blocks of "
+            "`jaxadapt.tune.objective.BLOCK` rollouts shared by the devices:",
+            "",
+            "| devices | seconds per iteration (the first compiles) | steady s per iteration | command wall s |",
+            "|---|---|---|---|",
+        ]
+        for r in t["rows"]:
+            lines.append(
+                f"| {r['devices']} | {', '.join(f'{x:.1f}' for x in r['seconds_per_iteration'])} "
+                f"| {r['steady_s']:.1f} | {r['command_wall_s']:.0f} |"
+            )
+        lines += [
+            "",
+            f"Speed-up on all devices: {t['speedup']:.2f}x; the training losses are "
+            f"{'bitwise the same' if t['same_losses'] else 'NOT the same'} on 1 and on all devices.",
             "",
         ]
     return "\n".join(lines)

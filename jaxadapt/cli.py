@@ -129,13 +129,13 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("file")
         p.add_argument("--out", required=True)
         p.add_argument("--resume", action="store_true")
+        p.add_argument(
+            "--devices",
+            type=int,
+            default=None,
+            help="devices to shard over (default: all; on the CPU one per core)",
+        )
         if name == "sweep":
-            p.add_argument(
-                "--devices",
-                type=int,
-                default=None,
-                help="devices to shard over (default: all; on the CPU one per core)",
-            )
             p.add_argument(
                 "--engine",
                 choices=("unrolled", "diffrax"),

@@ -106,6 +106,27 @@ def test_chunk_size_does_not_change_rows(reference, tmp_path):
     assert len(list((tmp_path / "out" / "chunks").glob("*.npz"))) == 4  # 2 chunks x 2 controllers
 
 
+def test_chunks_join_into_calls_of_one_unit_up_to_capacity():
+    """The runner joins consecutive chunks of a case and controller into one call of at
+    most `capacity` rollouts (a larger chunk runs alone); the order is kept."""
+    from types import SimpleNamespace
+
+    from jaxadapt.sweep.runner import _groups
+
+    a, b = SimpleNamespace(name="a"), SimpleNamespace(name="b")
+    todo = [(a, "adaptive", k, 10 * k, 10 * k + 10) for k in range(5)] + [(a, "frozen", 0, 0, 30)]
+    todo += [(b, "adaptive", 0, 0, 10), (b, "adaptive", 2, 20, 30)]  # chunk 1 already stored
+    groups = [[(c.name, ctl, k) for c, ctl, k, *_ in g] for g in _groups(todo, capacity=25)]
+    assert groups == [
+        [("a", "adaptive", 0), ("a", "adaptive", 1)],
+        [("a", "adaptive", 2), ("a", "adaptive", 3)],
+        [("a", "adaptive", 4)],
+        [("a", "frozen", 0)],
+        [("b", "adaptive", 0)],
+        [("b", "adaptive", 2)],
+    ]
+
+
 def test_resume_after_crash_gives_identical_table(reference, tmp_path, monkeypatch):
     spec = load_spec(write_sweep(tmp_path, 4))
     out = tmp_path / "out"
@@ -141,9 +162,11 @@ def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_
     """A sweep sharded over 2 host devices is killed (SIGKILL) once its first chunks
     exist; resumed here on 1 device it completes to the 1-device reference table,
     so the 2-device chunks are row-for-row identical to 1-device ones (the whole
-    table on a 2-device mesh is compared in test_sweep_multihost.py). One controller:
-    the reference's first 9 rows."""
-    path = write_sweep(tmp_path, 1, controllers=["adaptive"])  # 9 chunks: some left when the third appears
+    table on a 2-device mesh is compared in test_sweep_multihost.py). Chunks of one
+    rollout: the runner joins a controller's 9 into one call (`Runner.capacity`) and
+    writes them one by one; the kill comes once the adaptive ones exist, while the
+    frozen controller's call runs."""
+    path = write_sweep(tmp_path, 1)
     out = tmp_path / "out"
     flags = {
         "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
@@ -160,7 +183,7 @@ def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_
         try:
             t0 = time.monotonic()
             while time.monotonic() - t0 < 240 and proc.poll() is None:
-                if len(list((out / "chunks").glob("*.npz"))) >= 3:
+                if len(list((out / "chunks").glob("*.npz"))) >= 9:
                     break
                 time.sleep(0.005)
             finished = proc.poll() is not None
@@ -170,12 +193,12 @@ def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_
             proc.wait()
     assert not finished, "the sweep ended before it could be killed: " + (tmp_path / "stderr").read_text()[-3000:]
     n_before = len(list((out / "chunks").glob("*.npz")))
-    assert 3 <= n_before < 9 and not (out / "rollouts.csv").exists()
+    assert 9 <= n_before < 18 and not (out / "rollouts.csv").exists()
     assert "2 device(s)" in (tmp_path / "stdout").read_text()
     assert "rollout" in (tmp_path / "stderr").read_text()  # the progress bar
     assert json.loads((out / "manifest.json").read_text())["lanes"] == 4
     run_sweep(load_spec(path), out, resume=True, progress=False, plots=False)
-    assert (out / "rollouts.csv").read_text().splitlines() == reference.splitlines()[:10]
+    assert (out / "rollouts.csv").read_text() == reference
 
 
 def test_unstable_sample_is_data_and_rows_match_single_runs(tmp_path):

@@ -240,6 +240,47 @@ def test_gradient_matches_central_differences(problem, batch):
         assert abs(ad - fd) <= 1e-4 * abs(fd), f"{name}: AD {ad:.10g} vs FD {fd:.10g}"
 
 
+_ON_DEVICES = r"""
+import hashlib, sys
+import equinox as eqx, jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+from jaxadapt.cache import enable_cache
+from jaxadapt.tune import objective
+from jaxadapt.tune.config import load_problem
+from jaxadapt.tune.train import loss_and_grad
+enable_cache()
+objective.BLOCK = 1  # 4 blocks of one rollout: on 2 devices, 2 each
+problem = load_problem(sys.argv[1])
+params, static = eqx.partition(problem.tunable, problem.spec)
+batch = objective.make_batch(problem.sampler, problem.base, 5, jnp.arange(4))
+every = jax.devices
+for n in (2, 1):
+    jax.devices = lambda *a, n=n: every(*a)[:n]
+    jax.clear_caches()  # trace again, on the new mesh
+    out = loss_and_grad(params, static, batch, tuple(problem.ts.tolist()), problem.integrator, problem.objective)
+    digest = hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(out)))
+    print(len(out[1].cost.sharding.device_set), digest.hexdigest())
+"""
+
+
+def test_gradient_is_the_same_on_one_and_two_devices(tune_file):
+    """The batch's blocks are shared by the devices, and the loss, every rollout's
+    parts and the gradient come out bitwise the same on 1 and on 2 devices."""
+    import os
+    import subprocess
+    import sys
+
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": flags}
+    run = subprocess.run(
+        [sys.executable, "-c", _ON_DEVICES, str(tune_file)], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert run.returncode == 0, run.stderr[-3000:]
+    (two, d2), (one, d1) = [line.split() for line in run.stdout.split("\n") if line.strip()]
+    assert (two, one) == ("2", "1")  # the blocks really ran on 2 devices, then on 1
+    assert d2 == d1
+
+
 @pytest.mark.parametrize("barrier_weight", [0.0, 10.0])
 def test_gradient_with_a_falling_rollout_matches_central_differences(problem, batch, barrier_weight):
     """One rollout starts far out and falls (stopped early, frozen): the batch gradient

@@ -169,6 +169,12 @@ class Runner:
         parts = [jax.device_get(fn(jnp.asarray(padded[i : i + lanes]))) for i in range(0, len(padded), lanes)]
         return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[: len(indices)], *parts)
 
+    @property
+    def capacity(self) -> int:
+        """Rollouts one call runs at full speed: the engine's queues on every device
+        (more lanes finish together, so fewer idle at a call's end), else one block."""
+        return self.device_block * len(self.devices) if self.spec.engine == "unrolled" else self.block
+
     def _padded(self, indices):
         indices = np.asarray(indices)
         pad = (-len(indices)) % self.block
@@ -253,6 +259,25 @@ class Runner:
         return {"t": ts, "index": indices, **jax.device_get(out), **jax.device_get(drawn.values)}
 
 
+def _groups(todo, capacity: int):
+    """Consecutive chunks of one case and controller, joined up to `capacity` rollouts
+    per call (a chunk larger than that runs alone). A row depends only on its sample,
+    so this changes how fast the rows come, never what they are."""
+    group = []
+    for item in todo:
+        case, controller, _, start, stop = item
+        if group and (
+            (group[0][0].name, group[0][1]) != (case.name, controller)
+            or group[-1][4] != start
+            or sum(g[4] - g[3] for g in group) + stop - start > capacity
+        ):
+            yield group
+            group = []
+        group.append(item)
+    if group:
+        yield group
+
+
 def run_sweep(
     spec: SweepSpec, out, *, resume: bool = False, devices=None, progress: bool = True, plots: bool = True
 ) -> dict:
@@ -285,10 +310,19 @@ def run_sweep(
         smoothing=0.1,
     )
     try:
-        for case, controller, k, start, stop in todo:
-            bar.set_postfix_str(f"{case.name}/{controller} chunk {k}", refresh=False)
-            rows = runner.chunk(case, controller, np.arange(start, stop), on_block=bar.update)
-            store.write_chunk(case.name, controller, k, rows)
+        for group in _groups(todo, runner.capacity):
+            case, controller = group[0][:2]
+            ks = [g[2] for g in group]
+            bar.set_postfix_str(
+                f"{case.name}/{controller} chunk {'-'.join(map(str, sorted({ks[0], ks[-1]})))}", refresh=False
+            )
+            indices = np.concatenate([np.arange(start, stop) for *_, start, stop in group])
+            rows = runner.chunk(case, controller, indices, on_block=bar.update)
+            at = 0
+            for _, _, k, start, stop in group:  # each chunk stored on its own, as computed alone
+                part = slice(at, at + stop - start)
+                store.write_chunk(case.name, controller, k, jax.tree_util.tree_map(lambda x: x[part], rows))
+                at += stop - start
     finally:
         bar.close()
     if spec.trajectories:

@@ -73,6 +73,7 @@ def _plan(problem) -> str:
 def main(args) -> int:
     from ..files import check_dir
     from .config import load_problem
+    from .objective import batch_mesh
     from .train import check_fresh
 
     problem = load_problem(args.file)
@@ -88,7 +89,8 @@ def main(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print(
         f"tuning {problem.path}: {_plan(problem)}, {problem.config['objective']['t1']:g} s each; "
-        f"training {', '.join(problem.config['tunable']['train'])}",
+        f"training {', '.join(problem.config['tunable']['train'])}; "
+        f"{len(batch_mesh(problem.config['batch']['size']).devices.flat)} device(s)",
         flush=True,
     )
     if method == "adam":

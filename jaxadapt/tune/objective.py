@@ -38,6 +38,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .._types import Array, Float, Int, Scalar
 from ..assemble import Design, Initial, initial_state, make_loop
@@ -48,6 +49,9 @@ from ..simulate import OK, Integrator
 from ..sweep.samplers import Sampler, draw_batch
 from .params import Tunable
 
+#: rollouts per block of a batch (`_rollouts`): the unit the devices share
+BLOCK = 128
+_AXIS = "rollouts"
 #: how a rollout's J_track + J_settle is saturated (module docstring)
 SATURATIONS = ("tanh", "log")
 
@@ -208,9 +212,57 @@ def cost_reducer(design: Design, ts, objective: Objective) -> CostReducer:
     return CostReducer(objective, certificate(design), jnp.argmax(window), jnp.sum(window))
 
 
+def _blocks(n: int) -> tuple[int, int]:
+    block = min(n, BLOCK)
+    return block, -(-n // block)
+
+
+def batch_mesh(n: int) -> Mesh:
+    """The devices a batch of `n` rollouts runs on: the most that share its blocks
+    evenly. Its gradient and parts come out replicated on them (`replicated(n)`)."""
+    devices = jax.devices()
+    nb = _blocks(n)[1]
+    return Mesh(np.array(devices[: max(k for k in range(1, min(len(devices), nb) + 1) if nb % k == 0)]), (_AXIS,))
+
+
+def replicated(n: int) -> NamedSharding:
+    """Where a batch of `n` leaves its gradient: put the trained leaves (and the
+    optimiser's state) there too, so that every iteration calls one compiled program."""
+    return NamedSharding(batch_mesh(n), PartitionSpec())
+
+
 def _rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reducer_fn, switch=None, lanes=None):
-    """Run `batch` from the tuned constants through the engine: fixed steps in
-    lockstep (differentiable) when the integrator has a `dt`, else adaptive."""
+    """Run `batch` from the tuned constants through the engine, in blocks of
+    `BLOCK` rollouts shared by the devices (`jax.shard_map`).
+
+    A block's numbers depend only on its rollouts and the block size, never on
+    the device count: each block gets its own copy of the constants (stacked
+    outside the devices' work), so reverse mode returns one gradient per block,
+    and those are summed outside it in one fixed order. The devices used are the
+    most that divide the number of blocks evenly (a short batch is one block)."""
+    n = batch.K_factor.shape[0]
+    block, nb = _blocks(n)
+    take = np.minimum(np.arange(nb * block), n - 1)  # the last block padded with copies of the last rollout
+    blocks = jax.tree_util.tree_map(lambda x: x[take].reshape(nb, block, *x.shape[1:]), batch)
+    mesh = batch_mesh(n)
+    params, static = eqx.partition(tunable, eqx.is_array)
+    whole = lambda tree: jax.lax.with_sharding_constraint(tree, NamedSharding(mesh, PartitionSpec()))  # noqa: E731
+    # replicated, so that the per-block gradients are summed whole (the same sum on any mesh)
+    stacked = whole(jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (nb, *x.shape)), params))
+
+    def local(stacked_, blocks_):
+        one = lambda a: _block_rollouts(eqx.combine(a[0], static), a[1], ts, integrator, reducer_fn, switch, lanes)  # noqa: E731
+        return jax.lax.map(one, (stacked_, blocks_))
+
+    spec = PartitionSpec(_AXIS)
+    parts = jax.shard_map(local, mesh=mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False)(stacked, blocks)
+    # replicated too, so that the batch's aggregate is one reduction (the same on any mesh)
+    return whole(jax.tree_util.tree_map(lambda x: x.reshape(nb * block, *x.shape[2:])[:n], parts))
+
+
+def _block_rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reducer_fn, switch, lanes):
+    """One block through the engine: fixed steps in lockstep (differentiable) when
+    the integrator has a `dt`, else adaptive."""
     design = tunable.design(switch)
     K = jax.vmap(lambda f: tunable.initial_gain(f, design.A_m))(batch.K_factor)
     loop = make_loop(batch.plant, design)

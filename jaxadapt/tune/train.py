@@ -29,7 +29,7 @@ import optax
 from ..errors import CheckpointError
 from ..files import atomic_write, npz_bytes, rotate_write, set_aside
 from .config import Problem
-from .objective import CostParts, batch_loss, make_batch
+from .objective import CostParts, batch_loss, make_batch, replicated
 from .params import Tunable
 
 CHECKPOINT = "checkpoint.npz"
@@ -253,6 +253,8 @@ def train(problem: Problem, out, *, resume: bool = False, progress: bool = True,
     loaded = _load_latest(out, problem, params, opt_state) if resume else None
     if loaded is not None:
         start, params, opt_state, history = loaded
+    # where the gradient comes out, so that the first iteration compiles the same programs as the rest
+    params, opt_state = jax.device_put((params, opt_state), replicated(problem.config["batch"]["size"]))
     n_iter = problem.config["optimizer"]["iterations"]
     ts = tuple(problem.ts.tolist())  # static: the save grid is the step grid of the engine
     seed = problem.config["batch"]["seed"]
