@@ -49,7 +49,7 @@ from ..simulate import OK, Integrator
 from ..sweep.samplers import Sampler, draw_batch
 from .params import Tunable
 
-#: rollouts per block of a batch (`_rollouts`): the unit the devices share
+#: the most rollouts in a block of a batch (`_rollouts`): the unit the devices share
 BLOCK = 128
 _AXIS = "rollouts"
 #: how a rollout's J_track + J_settle is saturated (module docstring)
@@ -213,8 +213,9 @@ def cost_reducer(design: Design, ts, objective: Objective) -> CostReducer:
 
 
 def _blocks(n: int) -> tuple[int, int]:
-    block = min(n, BLOCK)
-    return block, -(-n // block)
+    """(block size, number of blocks): the fewest blocks of at most `BLOCK`, as equal as can be."""
+    nb = -(-n // BLOCK)
+    return -(-n // nb), nb
 
 
 def batch_mesh(n: int) -> Mesh:
@@ -232,8 +233,8 @@ def replicated(n: int) -> NamedSharding:
 
 
 def _rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reducer_fn, switch=None, lanes=None):
-    """Run `batch` from the tuned constants through the engine, in blocks of
-    `BLOCK` rollouts shared by the devices (`jax.shard_map`).
+    """Run `batch` from the tuned constants through the engine, in blocks of at
+    most `BLOCK` rollouts (`_blocks`) shared by the devices (`jax.shard_map`).
 
     A block's numbers depend only on its rollouts and the block size, never on
     the device count: each block gets its own copy of the constants (stacked
