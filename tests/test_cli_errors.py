@@ -129,7 +129,13 @@ CASES = [
     ("--devices 0", {}, "sweep sweep.toml --out o --devices 0", 2, ["--devices", "positive integer", "0"]),
     ("--devices above the cores", {}, "sweep sweep.toml --out o --devices 4096", 2, ["--devices", "4096", "more than"]),
     ("tune --devices 0", {}, "tune tune.toml --out t --devices 0", 2, ["--devices", "positive integer", "0"]),
-    ("tune --devices above the cores", {}, "tune tune.toml --out t --devices 4096", 2, ["--devices", "4096", "more than"]),
+    (
+        "tune --devices above the cores",
+        {},
+        "tune tune.toml --out t --devices 4096",
+        2,
+        ["--devices", "4096", "more than"],
+    ),
     # ---- damaged or foreign outputs (issue 9, 4)
     (
         "tune into a folder holding a checkpoint",

@@ -6,8 +6,9 @@ trajectory is ever stored. Two engines compute the same row:
 - `"unrolled"` (the default): `jaxadapt.engine.simulate_batch` with the
   `SummaryReducer`, which folds every saved time into the row during the
   integration. The design is a compile-time constant of the program (its zeros
-  are skipped), so each distinct design compiles once. A chunk's samples are
-  split evenly over the devices, each device's block padded to a fixed size
+  are skipped), so each distinct design compiles once. A call's samples
+  (consecutive chunks of a unit, joined up to `Runner.capacity`) are split
+  evenly over the devices, each device's block padded to a fixed size
   (padding costs nothing), and `lanes` rollouts per device run at once.
 - `"diffrax"`: `jax.vmap(simulate)` with `saveat_fn=trace_fn(loop, design)` and
   `summarise_trace`, the reference path, called on blocks of `lanes` rollouts
