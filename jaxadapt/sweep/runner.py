@@ -264,17 +264,18 @@ def _groups(todo, capacity: int):
     """Consecutive chunks of one case and controller, joined up to `capacity` rollouts
     per call (a chunk larger than that runs alone). A row depends only on its sample,
     so this changes how fast the rows come, never what they are."""
-    group = []
+    group, size = [], 0
     for item in todo:
         case, controller, _, start, stop = item
         if group and (
             (group[0][0].name, group[0][1]) != (case.name, controller)
             or group[-1][4] != start
-            or sum(g[4] - g[3] for g in group) + stop - start > capacity
+            or size + stop - start > capacity
         ):
             yield group
-            group = []
+            group, size = [], 0
         group.append(item)
+        size += stop - start
     if group:
         yield group
 
@@ -312,18 +313,14 @@ def run_sweep(
     )
     try:
         for group in _groups(todo, runner.capacity):
-            case, controller = group[0][:2]
-            ks = [g[2] for g in group]
-            bar.set_postfix_str(
-                f"{case.name}/{controller} chunk {'-'.join(map(str, sorted({ks[0], ks[-1]})))}", refresh=False
-            )
-            indices = np.concatenate([np.arange(start, stop) for *_, start, stop in group])
-            rows = runner.chunk(case, controller, indices, on_block=bar.update)
-            at = 0
+            case, controller, first, begin = group[0][:4]
+            last, end = group[-1][2], group[-1][4]
+            span = f"chunk {first}" if first == last else f"chunks {first}-{last}"
+            bar.set_postfix_str(f"{case.name}/{controller} {span}", refresh=False)
+            rows = runner.chunk(case, controller, np.arange(begin, end), on_block=bar.update)  # chunks are contiguous
             for _, _, k, start, stop in group:  # each chunk stored on its own, as computed alone
-                part = slice(at, at + stop - start)
+                part = slice(start - begin, stop - begin)
                 store.write_chunk(case.name, controller, k, jax.tree_util.tree_map(lambda x: x[part], rows))
-                at += stop - start
     finally:
         bar.close()
     if spec.trajectories:

@@ -90,7 +90,7 @@ def main(args) -> int:
     print(
         f"tuning {problem.path}: {_plan(problem)}, {problem.config['objective']['t1']:g} s each; "
         f"training {', '.join(problem.config['tunable']['train'])}; "
-        f"{len(batch_mesh(problem.config['batch']['size']).devices.flat)} device(s)",
+        f"{batch_mesh(problem.config['batch']['size']).size} device(s)",
         flush=True,
     )
     if method == "adam":

@@ -245,9 +245,9 @@ def _rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reduce
     block, nb = _blocks(n)
     take = np.minimum(np.arange(nb * block), n - 1)  # the last block padded with copies of the last rollout
     blocks = jax.tree_util.tree_map(lambda x: x[take].reshape(nb, block, *x.shape[1:]), batch)
-    mesh = batch_mesh(n)
+    sharding = replicated(n)
     params, static = eqx.partition(tunable, eqx.is_array)
-    whole = lambda tree: jax.lax.with_sharding_constraint(tree, NamedSharding(mesh, PartitionSpec()))  # noqa: E731
+    whole = lambda tree: jax.lax.with_sharding_constraint(tree, sharding)  # noqa: E731
     # replicated, so that the per-block gradients are summed whole (the same sum on any mesh)
     stacked = whole(jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (nb, *x.shape)), params))
 
@@ -256,7 +256,9 @@ def _rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reduce
         return jax.lax.map(one, (stacked_, blocks_))
 
     spec = PartitionSpec(_AXIS)
-    parts = jax.shard_map(local, mesh=mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False)(stacked, blocks)
+    parts = jax.shard_map(local, mesh=sharding.mesh, in_specs=(spec, spec), out_specs=spec, check_vma=False)(
+        stacked, blocks
+    )
     # replicated too, so that the batch's aggregate is one reduction (the same on any mesh)
     return whole(jax.tree_util.tree_map(lambda x: x.reshape(nb * block, *x.shape[2:])[:n], parts))
 
