@@ -273,16 +273,24 @@ def simulate_batch(
         h1 = jnp.where(max_d <= 1e-15, jnp.maximum(1e-6, h0 * 1e-3), (0.01 / max_d) ** (1 / order))
         return f0, jnp.minimum(jnp.minimum(100 * h0, h1), h_cap), fallen, acc
 
-    def attempt(shared_, per_, tprev, tnext, y, k1, running, acc, t_save):
-        """One step attempt; members not `running` keep their values. With a reducer,
-        also the accumulator with saved time `t_save` folded in at the step's
-        interpolant (the caller keeps it only if the step is accepted and contains
-        t_save: fused into the step, the fold costs no extra pass over the lanes)."""
+    def stage(shared_, per_, t, y):
+        """One evaluation of the vector field (a stage of the step)."""
+        loop_, _ = split.rebuild(shared_, per_)
+        return field(loop_, t, y)
+
+    def close(shared_, per_, tprev, tnext, y, ks, running, acc, t_save):
+        """The rest of a step attempt, given its stages `ks` (stacked): the solution,
+        the error estimate and the step-size rule, the divergence test; members not
+        `running` keep their values. With a reducer, also the accumulator with saved
+        time `t_save` folded in at the step's interpolant (the caller keeps it only if
+        the step is accepted and contains t_save: fused into the step, the fold costs
+        no extra pass over the lanes)."""
         loop_, reducer_ = split.rebuild(shared_, per_)
         h = tnext - tprev
-        if not fsal:
-            k1 = lax.optimization_barrier(field(loop_, tprev, y))
-        y1, err, ks = _rk_step(lambda t, x: field(loop_, t, x), tableau, tprev, h, y, k1)
+        ks = [jax.tree_util.tree_map(lambda K: K[j], ks) for j in range(stages)]
+        k1 = ks[0]
+        y1 = _combine(y, h, tableau.b_sol, ks)
+        err = _combine(jax.tree_util.tree_map(jnp.zeros_like, y), h, tableau.b_error, ks)
         if fixed:
             keep = running
             dt_next = h
@@ -306,7 +314,34 @@ def simulate_batch(
     # every lane, whatever n (a rollout's bits do not depend on its batch)
     by_lanes = n % L == 0 and n > L
     first_bl = batch_last(first, split.flags(True), L if by_lanes else n)
-    attempt_bl = batch_last(attempt, split.flags(True, True, True, True, True, True, True), L)
+    stage_bl = batch_last(stage, split.flags(True, True), L)
+    close_bl = batch_last(close, split.flags(True, True, True, True, True, True, True), L)
+    stages = len(tableau.c) + 1
+
+    def attempt_bl(shared_, per_, tprev, tnext, y, k1, running, acc, t_save):
+        """One step attempt on the lanes. The stages run in a loop, so that the
+        program holds the vector field once, not once per stage (a third of the
+        compile time); the combinations of earlier stages stay unrolled."""
+        h = tnext - tprev
+
+        def stage_input(i):
+            def combine(ks):
+                row = [float(a) for a in tableau.a_lower[i - 1]] if i else []
+                return _combine(y, h, row, [jax.tree_util.tree_map(lambda K: K[j], ks) for j in range(len(row))])
+
+            return combine
+
+        def body(i, ks):
+            # fusion boundaries around the stage: without them XLA inlines the stage's
+            # arithmetic into every consumer and splits the rest into many small loops
+            y_i = lax.optimization_barrier(lax.switch(i, [stage_input(j) for j in range(stages)], ks))
+            c = jnp.asarray([0.0, *map(float, tableau.c)], h.dtype)[i]
+            k_i = lax.optimization_barrier(stage_bl(shared_, per_, tprev + c * h, y_i))
+            return jax.tree_util.tree_map(lambda K, k: K.at[i].set(k), ks, k_i)
+
+        ks = jax.tree_util.tree_map(lambda k: jnp.zeros((stages, *k.shape), k.dtype).at[0].set(k), k1)
+        ks = lax.fori_loop(1 if fsal else 0, stages, body, ks)
+        return close_bl(shared_, per_, tprev, tnext, y, ks, running, acc, t_save)
 
     y_all = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), state0)
     if by_lanes:
