@@ -24,6 +24,7 @@ import json
 import os
 import platform
 import resource
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -98,6 +99,8 @@ def bench_sweeps(quick: bool, diffrax_n: int | None, work: Path) -> dict:
         r = run_command(["sweep", str(path), "--out", str(work / f"out-{len(out['rows'])}")], env)
         out["rows"].append({"command": f"jaxadapt sweep ({label})", "rollouts": total, **r})
         print(out["rows"][-1]["command"], f"{r['wall_s']:.1f} s", flush=True)
+    if not quick:  # the sweep's own result, to set beside docs/results.md's table
+        shutil.copy(work / "out-0" / "summary.json", HERE / "results" / "commands_perturb30_summary.json")
     ref_path, ref_total = path, total
     if diffrax_n is not None:
         (work / "sub").mkdir()

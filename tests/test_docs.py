@@ -2,6 +2,7 @@
 prints "ok"; K0 <= ||k*|| is accepted with a warning that the outputs record;
 statuses are named values (a rollout's and a summary's); the test command uses every core."""
 
+import os
 import re
 import subprocess
 import sys
@@ -24,7 +25,11 @@ README = (ROOT / "README.md").read_text()
 
 def test_readme_snippet_prints_a_named_status():
     snippet = re.search(r"```python\n(.*?)```", README, re.S).group(1)
-    p = subprocess.run([sys.executable, "-c", snippet], capture_output=True, text=True, cwd=ROOT)
+    # verbatim after a prelude that loads its programs from the tests' compilation cache
+    # (diffrax's checks as NaNs, so that its programs are cached; a NaN fails below)
+    prelude = "from jaxadapt.cache import enable_cache\nenable_cache()\n"
+    env = {**os.environ, "EQX_ON_ERROR": "nan"}
+    p = subprocess.run([sys.executable, "-c", prelude + snippet], capture_output=True, text=True, cwd=ROOT, env=env)
     assert p.returncode == 0, p.stderr
     status, settling = p.stdout.split()
     assert status == "ok" and 0 < float(settling) < 20
