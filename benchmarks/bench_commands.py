@@ -242,14 +242,15 @@ def bench_tune(quick: bool, work: Path) -> dict:
             ["tune", str(path), "--out", str(folder), "--devices", str(devices)],
             {"JAXADAPT_CACHE_DIR": str(work / "cache-tune")},
         )
-        secs = [float(h["seconds"]) for h in csv.DictReader(open(folder / "history.csv"))]
+        hist = list(csv.DictReader(open(folder / "history.csv")))
+        secs = [float(h["seconds"]) for h in hist]
         rows.append(
             {
                 "devices": devices,
                 "seconds_per_iteration": secs,
                 "steady_s": min(secs[1:]) if len(secs) > 1 else secs[0],
                 "command_wall_s": r["wall_s"],
-                "loss": [float(h["loss"]) for h in csv.DictReader(open(folder / "history.csv"))],
+                "loss": [float(h["loss"]) for h in hist],
             }
         )
         print(f"tune, {devices} device(s): steady {rows[-1]['steady_s']:.1f} s per iteration", flush=True)

@@ -325,11 +325,8 @@ def simulate_batch(
         h = tnext - tprev
 
         def stage_input(i):
-            def combine(ks):
-                row = [float(a) for a in tableau.a_lower[i - 1]] if i else []
-                return _combine(y, h, row, [jax.tree_util.tree_map(lambda K: K[j], ks) for j in range(len(row))])
-
-            return combine
+            row = tableau.a_lower[i - 1] if i else ()
+            return lambda ks: _combine(y, h, row, [jax.tree_util.tree_map(lambda K: K[j], ks) for j in range(i)])
 
         def body(i, ks):
             # fusion boundaries around the stage: without them XLA inlines the stage's
