@@ -176,7 +176,10 @@ def test_rows_unchanged_by_the_plant_redesign(both_engines):
     (tests/data/make_golden_rows.py, at commit 21ffaac): integers and flags exactly,
     floats to rounding. (At XLA's default optimisation, outside the tests, they are
     bit-identical; the test processes compile at O0 (conftest.py), which rounds
-    differently, by up to 1.2e-8 relative in the columns that end near zero.)"""
+    differently, by up to 1.2e-8 relative in the columns that end near zero; and CPUs
+    with other vector units round differently again.) A fallen rollout's row is taken at
+    its blow-up, which amplifies rounding (2.3e-6 relative in one final |y| on an AMD
+    EPYC): those rows are compared to 1e-4."""
     spec, rows = both_engines
     golden = np.load(REPO / "tests" / "data" / "golden_rows.npz")
     for controller in spec.controllers:
@@ -184,9 +187,13 @@ def test_rows_unchanged_by_the_plant_redesign(both_engines):
         prefix = f"{spec.name}/{controller}/"
         keys = {k[len(prefix) :] for k in golden.files if k.startswith(prefix)}
         assert keys == set(ours), keys ^ set(ours)
+        fell = golden[prefix + "status"] == 1
         for key in keys:
             want, got = golden[prefix + key], np.asarray(ours[key])
             if want.dtype.kind == "f":
-                np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-300, err_msg=f"{controller} {key}")
+                for rows_, rtol in ((~fell, 1e-6), (fell, 1e-4)):
+                    np.testing.assert_allclose(
+                        got[rows_], want[rows_], rtol=rtol, atol=1e-300, err_msg=f"{controller} {key}"
+                    )
             else:
                 np.testing.assert_array_equal(got, want, err_msg=f"{controller} {key}")
