@@ -12,8 +12,9 @@ one vector field; this module only decides the order in which they run.
   only: a `lax.while_loop`. `reduce_batch` runs it over a save grid and finishes each
   rollout's reduction (a sweep's rows, a validation's).
 - `simulate_lockstep`: fixed steps, every rollout on the same time grid, the save
-  grid on the step grid; a `lax.scan` with a checkpoint per saved time, so reverse
-  mode (`jax.grad`) runs through it. This is what tuning differentiates.
+  grid on the step grid; a `lax.scan` (with `Integrator(checkpoint=True)`, tuning's
+  default, a checkpoint per saved time), so reverse mode (`jax.grad`) runs through
+  it. This is what tuning differentiates.
 
 Both follow `jaxadapt.simulate`: its solvers' tableaux and interpolants, diffrax's
 `PIDController` rule (I-control, safety 0.9, factors 0.2-10, RMS norm), Hairer's
@@ -450,7 +451,6 @@ def simulate_lockstep(
     reducer: AbstractReducer,
     *,
     loop_axes=0,
-    checkpoint: bool = False,
     layout: str = "unrolled",
 ) -> BatchRollout:
     """Fixed steps of `integrator.dt` for the whole batch on one time grid, with the
@@ -459,8 +459,10 @@ def simulate_lockstep(
 
     A `lax.scan` over the saved times, each an inner scan of k steps. Reverse mode
     runs the unrolled VJP of each step (`jaxadapt.unroll.batch_last_vjp`) and stores
-    the batch's state at every step; with `checkpoint=True` it stores it at the saved
-    times only and recomputes the k steps in between (one more forward pass).
+    the batch's state at every step; with `integrator.checkpoint` it stores it at the
+    saved times only and recomputes the k steps in between (one more forward pass,
+    but its residuals stay in the cache: measured 2.3x faster and a sixth of the peak
+    memory for 512 rollouts of 10 s, docs/tuning.md).
 
     `layout="vmap"` evaluates the same per-rollout pieces with `jax.vmap` instead of
     unrolled. In reverse mode it is the faster of the two here, to compile and to run
@@ -552,7 +554,7 @@ def simulate_lockstep(
     def ts_j1(j):
         return ts_arr[j + 1]
 
-    body = jax.checkpoint(interval) if checkpoint else interval
+    body = jax.checkpoint(interval) if integrator.checkpoint else interval
     carry = (split.shared, split.per, y, acc, running, t_final, steps)
     (_, _, y, acc, running, t_final, steps), _ = lax.scan(body, carry, jnp.arange(ts.shape[0] - 1))
     status = jnp.where(fallen | ~running, DIVERGED, OK).astype(jnp.int32)

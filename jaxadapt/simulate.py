@@ -65,6 +65,9 @@ class Integrator(eqx.Module):
     max|y| exceeds `y_max`, or any state exceeds `state_max` in magnitude.
     `batching="unrolled"` evaluates the vector field of a vmapped batch in the
     unrolled batch-last form of `jaxadapt.unroll` (same results, faster on the CPU).
+    `checkpoint=True`: reverse mode through fixed steps in lockstep
+    (`jaxadapt.engine.simulate_lockstep`) keeps the state at the saved times only and
+    recomputes the steps between them (the same gradient, in less memory and time).
     """
 
     solver: str = eqx.field(static=True, default="tsit5")
@@ -75,6 +78,7 @@ class Integrator(eqx.Module):
     y_max: float = eqx.field(static=True, default=np.pi)
     state_max: float = eqx.field(static=True, default=1e6)
     batching: str = eqx.field(static=True, default="vmap")
+    checkpoint: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if self.batching not in BATCHINGS:

@@ -5,6 +5,7 @@ Every gradient test shares one compiled `loss_and_grad` (same problem statics)."
 
 import argparse
 import csv
+import dataclasses
 import io
 import json
 from pathlib import Path
@@ -312,6 +313,25 @@ def test_gradient_with_a_falling_rollout_matches_central_differences(problem, ba
         ad = float(jnp.sum(getattr(grads, name) * v))
         assert np.isfinite(ad) and abs(ad) > 1e-8, name
         assert abs(ad - fd) <= 1e-4 * abs(fd), f"{name}: AD {ad:.10g} vs FD {fd:.10g}"
+
+
+def test_checkpointed_gradient_is_the_stored_one(problem, batch):
+    """`[integrator] checkpoint` (the default) recomputes each save interval's steps in
+    reverse mode instead of storing them: the same loss, parts and gradient, to
+    rounding, on a batch with a rollout stopped early."""
+    assert problem.integrator.checkpoint
+    tunable = _off_default(problem)
+    fell = batch._replace(
+        initial=batch.initial._replace(plant=batch.initial.plant.at[0].set(jnp.array([1.9, -1.9, 0.0, 0.0])))
+    )
+    params, static = eqx.partition(tunable, problem.spec)
+    ts = tuple(problem.ts.tolist())
+    stored = dataclasses.replace(problem.integrator, checkpoint=False)
+    a = loss_and_grad(params, static, fell, ts, problem.integrator, problem.objective)
+    b = loss_and_grad(params, static, fell, ts, stored, problem.objective)
+    assert list(a[1].status) == [1, 0, 0]
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-14 * float(np.max(np.abs(y))))
 
 
 def test_certificate_is_the_only_channel_of_Q_and_mu(problem, batch):

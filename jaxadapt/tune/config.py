@@ -131,6 +131,7 @@ class IntegratorSection(Table):
     state_max: Positive = 1e4
     realisation: choice(*REALISATIONS) = "reduced"
     batching: choice(*BATCHINGS) = "vmap"
+    checkpoint: Flag = Field(True, description="reverse mode recomputes the steps between saved times")
 
 
 class OptimizerSection(Table):
@@ -320,6 +321,7 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
         atol=i.atol,
         dt=i.dt,
         batching=i.batching,
+        checkpoint=i.checkpoint,
         max_steps=i.max_steps,
         y_max=i.y_max,
         state_max=i.state_max,
@@ -394,10 +396,16 @@ def check_tune_memory(cfg: dict, base: Scenario) -> None:
     count = limits.save_count(oc["t1"], oc["save_dt"], "[objective] t1, save_dt")
     # reverse mode through the engine's lockstep steps keeps every step's input state
     # (and every saved time's), and holds one state-sized cotangent per rollout; the
-    # vmap layout keeps each step's residuals too
+    # vmap layout keeps each step's residuals too. Checkpointed, it keeps the state at
+    # the saved times and one save interval's steps at a time.
     steps = int(round(oc["t1"] / ic["dt"]))
     per_step = state * (VMAP_RESIDUALS if ic["batching"] == "vmap" else 1)
-    train_bytes = b["size"] * ((steps + count + 2) * per_step + 2 * count * trace) * limits.ITEM
+    if ic["checkpoint"]:
+        interval = max(1, int(round(oc["save_dt"] / ic["dt"])))
+        kept = (count + 2) * state + (interval + 2) * per_step
+    else:
+        kept = (steps + count + 2) * per_step
+    train_bytes = b["size"] * (kept + 2 * count * trace) * limits.ITEM
     limits.check_memory(
         train_bytes, f"a training batch ({b['size']} rollouts x {steps:,} steps of dt)", "[batch] size, [integrator] dt"
     )
