@@ -246,7 +246,8 @@ import hashlib, sys
 import equinox as eqx, jax, jax.numpy as jnp, numpy as np
 jax.config.update("jax_enable_x64", True)
 from jaxadapt.cache import enable_cache
-from jaxadapt.tune import objective
+from jaxadapt.simulate import Integrator
+from jaxadapt.tune import objective, validate
 from jaxadapt.tune.config import load_problem
 from jaxadapt.tune.train import loss_and_grad
 enable_cache()
@@ -261,12 +262,22 @@ for n in (2, 1):
     out = loss_and_grad(params, static, batch, tuple(problem.ts.tolist()), problem.integrator, problem.objective)
     digest = hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(out)))
     print(len(out[1].cost.sharding.device_set), digest.hexdigest())
+validate.LANES = 4  # 14 held-out rollouts in chunks of 8, 4 lanes: on 2 devices, a chunk each
+integ = Integrator(solver="tsit5", rtol=1e-6, atol=1e-8)
+for n in (2, 1):
+    jax.devices = lambda *a, n=n: every(*a)[:n]
+    jax.clear_caches()
+    rows = validate.rollouts(problem.base, "continuous", "reduced", problem.sampler, 7, 14, 1.0, 0.05, integ, problem.objective, 8)
+    assert rows["J"].shape == (14,) and np.all(rows["num_steps"] > 0)
+    digest = hashlib.sha256(b"".join(np.asarray(rows[k]).tobytes() for k in sorted(rows)))
+    print(len(jax.devices()), digest.hexdigest())
 """
 
 
 def test_gradient_is_the_same_on_one_and_two_devices(tune_file):
     """The batch's blocks are shared by the devices, and the loss, every rollout's
-    parts and the gradient come out bitwise the same on 1 and on 2 devices."""
+    parts and the gradient come out bitwise the same on 1 and on 2 devices; so do
+    the validation's rows, whose chunks the devices share too."""
     import os
     import subprocess
     import sys
@@ -277,9 +288,9 @@ def test_gradient_is_the_same_on_one_and_two_devices(tune_file):
         [sys.executable, "-c", _ON_DEVICES, str(tune_file)], env=env, capture_output=True, text=True, timeout=600
     )
     assert run.returncode == 0, run.stderr[-3000:]
-    (two, d2), (one, d1) = [line.split() for line in run.stdout.split("\n") if line.strip()]
-    assert (two, one) == ("2", "1")  # the blocks really ran on 2 devices, then on 1
-    assert d2 == d1
+    (two, d2), (one, d1), (vtwo, v2), (vone, v1) = [line.split() for line in run.stdout.split("\n") if line.strip()]
+    assert (two, one, vtwo, vone) == ("2", "1", "2", "1")  # really on 2 devices, then on 1
+    assert d2 == d1 and v2 == v1
 
 
 @pytest.mark.parametrize("barrier_weight", [0.0, 10.0])

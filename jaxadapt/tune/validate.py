@@ -18,6 +18,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, PartitionSpec
 
 from ..assemble import initial_state, make_loop
 from ..engine import Joint, reduce_batch
@@ -30,6 +31,7 @@ from .objective import Objective, aggregate, cost_reducer
 
 #: rollouts integrated at once by the engine in a validation chunk
 LANES = 64
+_AXIS = "rollouts"
 
 
 def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -43,21 +45,33 @@ def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
 
 
 @eqx.filter_jit
-def _rollouts(design, plants, initials, ts: tuple, integrator, objective, lanes: int):
-    """Summaries and costs of a chunk on the batch engine (both folded in one pass)."""
-    ts = np.asarray(ts)
-    loop = make_loop(plants, design)
-    state0 = jax.vmap(lambda i: initial_state(loop, i))(initials)
-    reducer = Joint((summary_reducer(design, ts), cost_reducer(design, ts, objective)))
-    s, c = reduce_batch(loop, state0, ts, integrator, reducer, lanes=lanes)
-    return {
-        "status": s.status,
-        "settled": s.settled,
-        "settling_time": s.settling_time,
-        "peak_abs_u": s.peak_abs_u,
-        "num_steps": s.num_steps,
-        "J": c.cost,
-    }
+def _rollouts(design, plants, initials, counts, ts: tuple, integrator, objective, lanes: int, mesh: Mesh):
+    """Summaries and costs of one chunk per device on the batch engine (both folded in
+    one pass), `lanes` rollouts at a time; only the first `counts[d]` rollouts of
+    device d's chunk are integrated. Each device's shape is one chunk whatever the
+    device count, so a rollout's numbers do not depend on it."""
+
+    def local(arrays_, plants_, initials_, counts_):
+        design, integrator, objective = eqx.combine(arrays_, static)
+        ts_ = np.asarray(ts)
+        loop = make_loop(plants_, design)
+        state0 = jax.vmap(lambda i: initial_state(loop, i))(initials_)
+        reducer = Joint((summary_reducer(design, ts_), cost_reducer(design, ts_, objective)))
+        s, c = reduce_batch(loop, state0, ts_, integrator, reducer, lanes=lanes, count=counts_[0])
+        return {
+            "status": s.status,
+            "settled": s.settled,
+            "settling_time": s.settling_time,
+            "peak_abs_u": s.peak_abs_u,
+            "num_steps": s.num_steps,
+            "J": c.cost,
+        }
+
+    arrays, static = eqx.partition((design, integrator, objective), eqx.is_array)
+    rows, whole = PartitionSpec(_AXIS), PartitionSpec()
+    return jax.shard_map(local, mesh=mesh, in_specs=(whole, rows, rows, rows), out_specs=rows, check_vma=False)(
+        arrays, plants, initials, counts
+    )
 
 
 def rollouts(
@@ -73,27 +87,22 @@ def rollouts(
     objective: Objective,
     chunk: int = 128,
 ) -> dict:
-    """Per-rollout numbers of `size` held-out rollouts of `scenario` (numpy)."""
+    """Per-rollout numbers of `size` held-out rollouts of `scenario` (numpy): one
+    chunk per device at a time, on every device (at most one per chunk)."""
     design = dataclasses.replace(scenario.design, switch=switch, realisation=realisation)
     ts = tuple(save_times(t1, save_dt).tolist())
+    lanes = LANES if chunk % LANES == 0 else chunk
+    devices = jax.devices()
+    mesh = Mesh(np.array(devices[: min(len(devices), -(-size // chunk))]), (_AXIS,))
+    k = mesh.size
     parts = []
-    for start in range(0, size, chunk):
-        idx = jnp.arange(start, start + chunk)  # a full chunk always (one compile); cut below
+    for start in range(0, size, k * chunk):
+        idx = jnp.arange(start, start + k * chunk)  # full chunks always (one compile); cut below
         sample = draw_batch(sampler, scenario, seed, idx)
-        parts.append(
-            jax.device_get(
-                _rollouts(
-                    design,
-                    sample.plant,
-                    sample.initial,
-                    ts,
-                    integrator,
-                    objective,
-                    LANES if chunk % LANES == 0 else chunk,
-                )
-            )
-        )
-    return {k: np.concatenate([p[k] for p in parts])[:size] for k in parts[0]}
+        counts = np.clip(size - start - chunk * np.arange(k), 0, chunk).astype(np.int32)
+        out = _rollouts(design, sample.plant, sample.initial, counts, ts, integrator, objective, lanes, mesh)
+        parts.append(jax.device_get(out))
+    return {key: np.concatenate([p[key] for p in parts])[:size] for key in parts[0]}
 
 
 def summarise(r: dict, alpha: float) -> dict:
