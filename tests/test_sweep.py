@@ -152,6 +152,15 @@ def test_resume_after_crash_gives_identical_table(reference, tmp_path, monkeypat
     assert (out / "rollouts.csv").read_text() == reference
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process `pid` (Linux's /proc; elsewhere 0)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return 0.0
+
+
 def _cli(args, env_extra=None, prefix=(), **kw):
     env = {**os.environ, "JAX_PLATFORMS": "cpu", **(env_extra or {})}
     code = "import sys; from jaxadapt.cli import main; sys.exit(main(sys.argv[1:]))"
@@ -182,7 +191,8 @@ def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_
         )
         try:
             t0 = time.monotonic()
-            while time.monotonic() - t0 < 240 and proc.poll() is None:
+            # the niced child gets little CPU on a busy machine: the limit is its own CPU time
+            while proc.poll() is None and _cpu_seconds(proc.pid) < 240 and time.monotonic() - t0 < 1800:
                 if len(list((out / "chunks").glob("*.npz"))) >= 9:
                     break
                 time.sleep(0.005)
