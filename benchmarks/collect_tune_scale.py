@@ -1,0 +1,46 @@
+"""Collect the at-scale tuning study (docs/tuning.md) into benchmarks/results/tune_scale.{json,md}:
+
+python benchmarks/collect_tune_scale.py /work/runs   # the folder holding scale/, scale_settle/, scale_settle_s2/
+"""
+
+import json
+import sys
+from pathlib import Path
+
+R = Path(sys.argv[1] if len(sys.argv) > 1 else "/work/runs")
+RESULTS = Path(__file__).resolve().parent / "results"
+runs = {
+    "settle_weight 1": [R / "scale/adam-1", R / "scale/adam-2", R / "scale/cmaes-1"],
+    "settle_weight 10": [R / "scale_settle/adam-1", R / "scale_settle_s2/adam-2", R / "scale_settle/cmaes-1"],
+}
+out = {"runs": []}
+for objective, folders in runs.items():
+    for f in folders:
+        if not (f / "validation.json").exists():
+            continue
+        v = json.loads((f / "validation.json").read_text())
+        fig5 = json.loads((f / "fig5_tuned.json").read_text()) if (f / "fig5_tuned.json").exists() else None
+        out["runs"].append(
+            {"objective": objective, "folder": f.name, "budget": v["budget"], "rows": v["rows"], "fig5": fig5}
+        )
+out["tables"] = {}
+for name, path in (
+    ("settle_weight 1, seed 1", R / "scale1.log"),
+    ("settle_weight 1, seed 2", R / "scale2.log"),
+    ("settle_weight 10, seed 1 (with the sweeps)", R / "scale_settle/compare.md"),
+    ("settle_weight 10, seed 2", R / "scale_settle_s2/compare.md"),
+):
+    if path.exists():
+        text = path.read_text()
+        out["tables"][name] = text[text.index("Budget:") :] if "Budget:" in text else text
+(RESULTS / "tune_scale.json").write_text(json.dumps(out, indent=1, default=float))
+md = [
+    "# Tuning at the issue's scale (batches of 512, 200 iterations; 2026-12-17)",
+    "",
+    "Collected from the runs of docs/tuning.md's section \"At the issue's scale\" (`benchmarks/tune_compare.py`).",
+    "",
+]
+for name, text in out["tables"].items():
+    md += [f"## {name}", "", text.strip(), ""]
+(RESULTS / "tune_scale.md").write_text("\n".join(md))
+print(len(out["runs"]), list(out["tables"]))
