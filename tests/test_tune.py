@@ -194,6 +194,13 @@ def batch(problem):
     return make_batch(problem.sampler, problem.base, 5, jnp.arange(3))
 
 
+@pytest.fixture(scope="module")
+def fell(batch):
+    """`batch` with its first rollout started far out, so that it falls (stopped early)."""
+    plant0 = batch.initial.plant.at[0].set(jnp.array([1.9, -1.9, 0.0, 0.0]))
+    return batch._replace(initial=batch.initial._replace(plant=plant0))
+
+
 def test_fallen_rollouts_fold_only_states_within_the_limits(problem):
     """A fall ends with a step that can leave the limits by orders of magnitude (RK4:
     |y| 4e7 rad seen). The stop state is not folded, so every fallen rollout's cost
@@ -289,19 +296,18 @@ def test_gradient_is_the_same_on_one_and_two_devices(tune_file):
     )
     assert run.returncode == 0, run.stderr[-3000:]
     (two, d2), (one, d1), (vtwo, v2), (vone, v1) = [line.split() for line in run.stdout.split("\n") if line.strip()]
-    assert (two, one, vtwo, vone) == ("2", "1", "2", "1")  # really on 2 devices, then on 1
+    # the gradient's outputs really lie on 2 devices, then 1; the validation saw 2, then 1
+    assert (two, one, vtwo, vone) == ("2", "1", "2", "1")
     assert d2 == d1 and v2 == v1
 
 
 @pytest.mark.parametrize("barrier_weight", [0.0, 10.0])
-def test_gradient_with_a_falling_rollout_matches_central_differences(problem, batch, barrier_weight):
+def test_gradient_with_a_falling_rollout_matches_central_differences(problem, fell, barrier_weight):
     """One rollout starts far out and falls (stopped early, frozen): the batch gradient
     stays finite and matches finite differences; the fallen rollout is data. With the
     barrier on, the fallen rollout's approach to the fall adds to the loss and to its
     gradient (weights are data: the same compiled program)."""
     tunable = _off_default(problem)
-    plant0 = batch.initial.plant.at[0].set(jnp.array([1.9, -1.9, 0.0, 0.0]))
-    fell = batch._replace(initial=batch.initial._replace(plant=plant0))
     objective = eqx.tree_at(
         lambda o: o.barrier_weight, problem.objective, jnp.full_like(problem.objective.barrier_weight, barrier_weight)
     )
@@ -326,15 +332,12 @@ def test_gradient_with_a_falling_rollout_matches_central_differences(problem, ba
         assert abs(ad - fd) <= 1e-4 * abs(fd), f"{name}: AD {ad:.10g} vs FD {fd:.10g}"
 
 
-def test_checkpointed_gradient_is_the_stored_one(problem, batch):
+def test_checkpointed_gradient_is_the_stored_one(problem, fell):
     """`[integrator] checkpoint` (the default) recomputes each save interval's steps in
     reverse mode instead of storing them: the same loss, parts and gradient, to
     rounding, on a batch with a rollout stopped early."""
     assert problem.integrator.checkpoint
     tunable = _off_default(problem)
-    fell = batch._replace(
-        initial=batch.initial._replace(plant=batch.initial.plant.at[0].set(jnp.array([1.9, -1.9, 0.0, 0.0])))
-    )
     params, static = eqx.partition(tunable, problem.spec)
     ts = tuple(problem.ts.tolist())
     stored = dataclasses.replace(problem.integrator, checkpoint=False)
