@@ -8,6 +8,7 @@ import csv
 import dataclasses
 import io
 import json
+import tomllib
 from pathlib import Path
 
 import equinox as eqx
@@ -488,6 +489,10 @@ def test_cli_writes_a_loadable_tuned_scenario(tune_file, problem, tmp_path):
         ({"optimizer": {"method": "cmaes"}, "search": {"population": 1}}, "[search] population"),
         ({"search": {"batch_size": 0}}, "[search] batch_size"),
         ({"search": {"budgets": 1}}, "[search] budgets: unknown key"),
+        ({"batch": {"curriculum": 1.0}}, "[batch] curriculum"),
+        ({"batch": {"curriculum_start": 0.0}}, "[batch] curriculum_start"),
+        ({"batch": {"curriculum_start": 1.5}}, "[batch] curriculum_start: must be at most 1"),
+        ({"batch": {"curriculum": 0.5}, "optimizer": {"method": "cmaes"}}, "[batch] curriculum: only for"),
     ],
 )
 def test_tune_file_errors_name_the_field(patch, message):
@@ -497,6 +502,27 @@ def test_tune_file_errors_name_the_field(patch, message):
     with pytest.raises(TuneFileError) as e:
         from_dict(raw)
     assert message in str(e.value)
+
+
+def test_curriculum_narrows_every_spread_and_then_draws_the_full_distribution(tune_file):
+    """[batch] curriculum = 0.5 over 3 iterations, from a quarter: iteration 0 draws
+    q(0), the arm's factors and the estimates' errors within a quarter of their full
+    spreads; from iteration 1.5 on, the full distribution, the very same draws."""
+    raw = tomllib.loads(tune_file.read_text())
+    raw["batch"].update(curriculum=0.5, curriculum_start=0.25, size=64)
+    p = from_dict(raw)
+    full = make_batch(p.sampler, p.base, 5, jnp.arange(64))
+    first = make_batch(p.sampler_at(0), p.base, 5, jnp.arange(64))
+    q = np.asarray(first.initial.plant)[:, :2]
+    assert np.all(np.abs(q) <= 0.25 * 0.4) and np.max(np.abs(q)) > 0.5 * 0.25 * 0.4
+    for name in p.sampler.perturb_keys or ():
+        factor = np.asarray(getattr(first.plant, name)) / float(getattr(p.base.plant, name))
+        assert np.all(np.abs(factor - 1) <= 0.25 * 0.2 + 1e-12)
+    spread = lambda b: np.abs(np.asarray(b.initial.B_hat) / np.asarray(p.base.initial.B_hat) - 1)  # noqa: E731
+    nz = np.abs(np.asarray(p.base.initial.B_hat)) > 0
+    assert np.std(spread(first)[:, nz]) < 0.4 * np.std(spread(full)[:, nz])
+    later = make_batch(p.sampler_at(2), p.base, 5, jnp.arange(64))
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(later), jax.tree.leaves(full), strict=True))
 
 
 def test_saturations_bound_the_cost_and_keep_its_slope():

@@ -99,6 +99,12 @@ class BatchSection(Table):
     spread_B_hat: NonNegative = 0.2
     spread_G_hat: NonNegative = 0.2
     spread_K: NonNegative = 0.2
+    curriculum: Fraction = Field(
+        0.0,
+        description="the first fraction of the iterations draws from a narrower distribution, "
+        "growing linearly from curriculum_start to the full one (adam only); 0: off",
+    )
+    curriculum_start: Positive = Field(0.25, description="the first iteration's scale of every spread, at most 1")
 
 
 class ObjectiveSection(Table):
@@ -204,6 +210,28 @@ class Problem:
     integrator: Integrator
     ts: np.ndarray
 
+    def sampler_at(self, iteration: int) -> Sampler:
+        """The training distribution of `iteration`: the full one, or under a curriculum
+        ([batch] curriculum = c > 0) for the first c x iterations a narrower one, every
+        spread (the q(0) box about its centre, the arm's perturbation, the initial
+        estimates') scaled by s growing linearly from curriculum_start to 1."""
+        b = self.config["batch"]
+        ramp = b["curriculum"] * self.config["optimizer"]["iterations"]
+        if ramp <= 0 or iteration >= ramp:
+            return self.sampler
+        s = b["curriculum_start"] + (1 - b["curriculum_start"]) * iteration / ramp
+        sm = self.sampler
+        mid, half = (sm.q0_low + sm.q0_high) / 2, (sm.q0_high - sm.q0_low) / 2
+        return dataclasses.replace(
+            sm,
+            q0_low=mid - s * half,
+            q0_high=mid + s * half,
+            perturb=s * sm.perturb,
+            spread_B_hat=s * sm.spread_B_hat,
+            spread_G_hat=s * sm.spread_G_hat,
+            spread_K=s * sm.spread_K,
+        )
+
     def batch_indices(self, iteration: int) -> np.ndarray:
         """Indices of the training batch of `iteration` (a fresh batch each iteration
         when `resample`, else the same one)."""
@@ -265,6 +293,13 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     hi = np.full(d, 0.5) if b.q0_high is None else _vector(b.q0_high, "[batch] q0_high", d)
     if np.any(hi < lo):
         raise ScenarioError("[batch] q0_high: must not be below q0_low")
+    if b.curriculum_start > 1:
+        raise ScenarioError(f"[batch] curriculum_start: must be at most 1, got {b.curriculum_start}")
+    if b.curriculum > 0 and p.method != "adam":
+        raise ScenarioError(
+            f'[batch] curriculum: only for [optimizer] method = "adam" (the baselines draw the full distribution), '
+            f"got method = {p.method!r}"
+        )
     sampler = Sampler(
         q0_low=jnp.asarray(lo),
         q0_high=jnp.asarray(hi),

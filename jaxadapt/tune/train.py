@@ -267,7 +267,7 @@ def train(problem: Problem, out, *, resume: bool = False, progress: bool = True,
         for it in range(start, n_iter):
             t0 = time.perf_counter()
             # drawn eagerly: a plant's value check cannot run under jit
-            batch = make_batch(problem.sampler, problem.base, seed, jnp.asarray(problem.batch_indices(it)))
+            batch = make_batch(problem.sampler_at(it), problem.base, seed, jnp.asarray(problem.batch_indices(it)))
             loss, parts, grads = loss_and_grad(params, static, batch, ts, problem.integrator, problem.objective)
             new_params, opt_state, gnorm = apply_update(params, grads, opt_state, optimizer)
             loss = float(loss)
