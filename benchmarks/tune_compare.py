@@ -15,6 +15,8 @@ Budget (`--budget`):
 - `seconds` (default): each search gets the wall time of the gradient run with the
   same seed, its compile excluded (iteration 0's time replaced by the median of the
   others); the searches' compile is not charged either. So the gradient runs first.
+  `--seconds S` gives every search S seconds instead (for a gradient run that shared
+  the machine, whose iterations were slowed).
 
 Then each tuned scenario is simulated on the paper's fig5 scenario (settling time,
 peak torque). Two optional `jaxadapt sweep` studies run on every tuned file, on the
@@ -105,6 +107,12 @@ def main(argv=None) -> int:
     p.add_argument("--methods", nargs="+", default=["adam", "random", "cmaes"])
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
     p.add_argument("--budget", choices=("seconds", "rollouts"), default="seconds")
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=None,
+        help="the searches' budget in seconds, instead of this seed's gradient run's (e.g. when that run shared the machine)",
+    )
     p.add_argument("--search-batch", type=int, default=64, help="[search] batch_size of the baselines")
     p.add_argument("--generalise", type=int, default=0, help="n per controller of a perturb30 sweep on each tuned file")
     p.add_argument(
@@ -139,7 +147,9 @@ def main(argv=None) -> int:
         for method in sorted(a.methods, key=lambda m: m != "adam"):
             folder = out / f"{method}-{seed}"
             log = out / f"{method}-{seed}.log"
-            if method != "adam" and a.budget == "seconds":
+            if method != "adam" and a.budget == "seconds" and a.seconds:
+                grad_s = a.seconds
+            elif method != "adam" and a.budget == "seconds":
                 if "adam" not in a.methods:
                     sys.exit("tune_compare: --budget seconds needs the adam run (its wall time is the budget)")
                 grad_s = gradient_seconds(out / f"adam-{seed}" / "history.csv")
