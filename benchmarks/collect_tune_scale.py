@@ -1,6 +1,6 @@
 """Collect the at-scale tuning study (docs/tuning.md) into benchmarks/results/tune_scale.{json,md}:
 
-python benchmarks/collect_tune_scale.py /work/runs   # the folder holding scale/, scale_settle/, scale_settle_s2/
+python benchmarks/collect_tune_scale.py /work/runs   # the folder holding scale/, scale_settle*/, scale_curriculum/
 """
 
 import json
@@ -11,7 +11,16 @@ R = Path(sys.argv[1] if len(sys.argv) > 1 else "/work/runs")
 RESULTS = Path(__file__).resolve().parent / "results"
 runs = {
     "settle_weight 1": [R / "scale/adam-1", R / "scale/adam-2", R / "scale/cmaes-1"],
-    "settle_weight 10": [R / "scale_settle/adam-1", R / "scale_settle_s2/adam-2", R / "scale_settle/cmaes-1"],
+    "settle_weight 10": [
+        R / "scale_settle/adam-1",
+        R / "scale_settle_s2/adam-2",
+        R / "scale_settle_s3/adam-3",
+        R / "scale_settle/random-1",
+        R / "scale_settle_s2/random-2",
+        R / "scale_settle/cmaes-1",
+        R / "scale_settle_s2/cmaes-2",
+    ],
+    "settle_weight 10, curriculum 0.5 from 0.25": [R / "scale_curriculum/adam-1"],
 }
 out = {"runs": []}
 for objective, folders in runs.items():
@@ -28,14 +37,16 @@ for name, path in (
     ("settle_weight 1, seed 1", R / "scale1.log"),
     ("settle_weight 1, seed 2", R / "scale2.log"),
     ("settle_weight 10, seed 1 (with the sweeps)", R / "scale_settle/compare.md"),
-    ("settle_weight 10, seed 2", R / "scale_settle_s2/compare.md"),
+    ("settle_weight 10, seed 2 (searches: seed 1's gradient seconds)", R / "scale_settle_s2/compare.md"),
+    ("settle_weight 10, seed 3", R / "scale_settle_s3/compare.md"),
+    ("settle_weight 10, curriculum 0.5 from 0.25, seed 1", R / "scale_curriculum/compare.md"),
 ):
     if path.exists():
         text = path.read_text()
         out["tables"][name] = text[text.index("Budget:") :] if "Budget:" in text else text
 (RESULTS / "tune_scale.json").write_text(json.dumps(out, indent=1, default=float))
 md = [
-    "# Tuning at the issue's scale (batches of 512, 200 iterations; 2026-12-17)",
+    "# Tuning at the issue's scale (batches of 512, 200 iterations; 2026-12-17, two sessions)",
     "",
     "Collected from the runs of docs/tuning.md's section \"At the issue's scale\" (`benchmarks/tune_compare.py`).",
     "",
