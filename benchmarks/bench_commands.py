@@ -9,7 +9,8 @@ paths, in one run (issue 8).
    each in a fresh process with a fresh compilation cache (compilation included),
    then the engine once more with the cache warm. `--diffrax-n N` runs the reference
    on the first N samples per controller only (a copy of the file with n = N) and
-   extrapolates its time to the full file (said so in the table).
+   scales its time to the full file (said so in the table; an estimate, which on
+   2026-12-17 was 35 % off: the default runs the whole file).
 2. The engine's cost per rollout-step with the sweep's metrics folded in against
    without (in-process, one device, the same rollouts).
 3. One tuning gradient of `sweeps/tune.toml`'s loss for 1024 rollouts of 10 s against
@@ -291,9 +292,10 @@ def markdown(res: dict) -> str:
     ]
     if any("extrapolated_wall_s" in r for r in s["rows"]):
         lines += [
-            "The reference's time is its whole wall time scaled linearly, compilation included, so it "
-            "overstates the reference by up to (scale - 1) x its compile time: the speed-ups are upper "
-            "bounds by that much."
+            "The reference's time is its wall time on the slice scaled linearly, compilation included: "
+            "an estimate only. Measured on 2026-12-17, the whole file took 450 s on `--engine diffrax`, "
+            "where scaling 2,000 rollouts gave 605 s and a line through 1,000 and 2,000 gave 257 s: "
+            "run the benchmark without --diffrax-n for numbers to quote."
         ]
     lines += [""]
     m = res["metrics"]
