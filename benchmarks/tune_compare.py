@@ -147,12 +147,13 @@ def main(argv=None) -> int:
         for method in sorted(a.methods, key=lambda m: m != "adam"):
             folder = out / f"{method}-{seed}"
             log = out / f"{method}-{seed}.log"
-            if method != "adam" and a.budget == "seconds" and a.seconds:
-                grad_s = a.seconds
-            elif method != "adam" and a.budget == "seconds":
-                if "adam" not in a.methods:
+            if method != "adam" and a.budget == "seconds":
+                if a.seconds:
+                    grad_s = a.seconds
+                elif "adam" not in a.methods:
                     sys.exit("tune_compare: --budget seconds needs the adam run (its wall time is the budget)")
-                grad_s = gradient_seconds(out / f"adam-{seed}" / "history.csv")
+                else:
+                    grad_s = gradient_seconds(out / f"adam-{seed}" / "history.csv")
             cfg = variant(raw, src.parent, method, seed, a.budget, grad_s, a.search_batch)
             path = write_toml(cfg, out / f"{method}-{seed}.toml")
             if not (folder / "validation.json").exists():

@@ -515,7 +515,8 @@ def test_curriculum_narrows_every_spread_and_then_draws_the_full_distribution(tu
     first = make_batch(p.sampler_at(0), p.base, 5, jnp.arange(64))
     q = np.asarray(first.initial.plant)[:, :2]
     assert np.all(np.abs(q) <= 0.25 * 0.4) and np.max(np.abs(q)) > 0.5 * 0.25 * 0.4
-    for name in p.sampler.perturb_keys or ():
+    assert p.sampler.perturb_keys  # the arm's parameters really are perturbed
+    for name in p.sampler.perturb_keys:
         factor = np.asarray(getattr(first.plant, name)) / float(getattr(p.base.plant, name))
         assert np.all(np.abs(factor - 1) <= 0.25 * 0.2 + 1e-12)
     spread = lambda b: np.abs(np.asarray(b.initial.B_hat) / np.asarray(p.base.initial.B_hat) - 1)  # noqa: E731
