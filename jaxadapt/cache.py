@@ -15,11 +15,21 @@ Every program is cached, however fast it compiled (`min_compile_time_secs = 0`):
 a start-up is many small programs, each of which costs more to compile than to
 load. The cache key is jax's own (the program, the jax/jaxlib version, the
 compile options and the device), so a change of code or version simply misses.
+
+A sweep's engine programs are also kept traced (`lowered_program`: `jax.export`, in
+`exported/` of the same directory, not under the size cap, a few hundred KB each),
+because tracing one takes seconds; their key is a digest of what they are built from
+and of the source files they run, so an edit of the package or of a plant's file
+traces afresh.
 """
 
 import contextlib
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import jax
 
 ENV_SWITCH = "JAXADAPT_CACHE"
 ENV_DIR = "JAXADAPT_CACHE_DIR"
@@ -107,3 +117,114 @@ def _evict_check_traces(_errors) -> None:
         clear = getattr(getattr(fn, "_cached", None), "clear_cache", None)
         if clear is not None:
             clear()
+
+
+#: the exported programs' folder, inside the compilation cache's directory
+EXPORTED = "exported"
+
+
+def lowered_program(fn, args, key) -> "jax.stages.Lowered":
+    """`fn` (jitted) lowered for `args` (a pytree of `jax.ShapeDtypeStruct`), as a
+    function of the flat leaves of `args`; call its compiled form with
+    `jax.tree_util.tree_leaves(...)` of real arguments.
+
+    With the compilation cache on, the lowered program is also stored with
+    `jax.export` (in `EXPORTED/` of the cache's directory) under a digest of `key`
+    (everything `fn` is built from), of the structure and shapes of `args`, of the
+    versions of jax, jaxlib, equinox and diffrax, of the source of the jaxadapt
+    package and of every class in `key` and `args`. A later process with the same
+    digest loads it instead of tracing again (the trace of a sweep's engine program
+    takes seconds; the compile is then a hit in the compilation cache)."""
+    import hashlib
+
+    import jax
+
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    flat = jax.jit(lambda *xs: fn(*jax.tree_util.tree_unflatten(treedef, xs)))
+    folder = export_dir()
+    if folder is None:
+        return flat.lower(*leaves)
+    h = hashlib.sha256()
+    for part in (_versions(), _sources(key, args), str(treedef), _fingerprint(key)):
+        h.update(part if isinstance(part, bytes) else repr(part).encode())
+    for x in leaves:
+        h.update(repr((x.shape, x.dtype.str, getattr(x, "sharding", None))).encode())
+    path = folder / f"{h.hexdigest()}.jaxexport"
+    try:
+        exported = jax.export.deserialize(bytearray(path.read_bytes()))
+    except Exception:  # absent, unreadable or damaged: trace it (again)
+        exported = jax.export.export(flat)(*leaves)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_bytes(exported.serialize())
+            os.replace(tmp, path)
+        except OSError:  # an unwritable cache: the program still runs, traced each time
+            pass
+    return jax.jit(exported.call).lower(*leaves)
+
+
+def export_dir() -> Path | None:
+    """Where `lowered_program` stores programs: EXPORTED/ in the compilation cache's
+    directory, or None when the cache is off (or the run has several processes)."""
+    import jax
+
+    folder = jax.config.jax_compilation_cache_dir
+    return Path(folder) / EXPORTED if folder and jax.process_count() == 1 else None
+
+
+def _versions() -> tuple:
+    import diffrax
+    import equinox
+    import jax
+    import jaxlib
+
+    return (jax.__version__, jaxlib.__version__, equinox.__version__, diffrax.__version__, jax.config.jax_enable_x64)
+
+
+def _fingerprint(obj):
+    """A hashable description of `obj` by value (array leaves as their bytes)."""
+    import jax
+    import numpy as np
+
+    leaves, treedef = jax.tree_util.tree_flatten(obj)
+    parts = [str(treedef)]
+    for x in leaves:
+        if isinstance(x, np.ndarray | np.generic | jax.Array):
+            x = np.asarray(x)
+            parts.append((x.shape, x.dtype.str, x.tobytes()))
+        else:
+            parts.append(repr(x))
+    return tuple(parts)
+
+
+def _sources(*trees) -> bytes:
+    """The source files of the jaxadapt package and of every class in `trees`."""
+    import hashlib
+    import inspect
+
+    import jax
+
+    files = set(Path(__file__).parent.rglob("*.py"))
+
+    def visit(node):
+        if isinstance(node, type):
+            try:
+                files.add(Path(inspect.getsourcefile(node)))
+            except (TypeError, OSError):
+                pass
+        elif isinstance(node, tuple | list | dict):
+            for x in node.values() if isinstance(node, dict) else node:
+                visit(x)
+
+    def classes(td):
+        visit(td.node_data())
+        for child in td.children():
+            classes(child)
+
+    for tree in trees:
+        classes(jax.tree_util.tree_structure(tree))
+    h = hashlib.sha256()
+    for f in sorted(files):
+        h.update(str(f).encode() + f.read_bytes())
+    return h.digest()

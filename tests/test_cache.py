@@ -54,3 +54,42 @@ def test_cacheable_checks_remove_host_callbacks_and_do_not_leak():
         jax.block_until_ready(jax.jit(lambda ts, a: _solve(ts, a) + 1)(good.at[3].set(0.9), 1.0))
     np.testing.assert_allclose(jax.jit(_solve)(good, 1.0)[-1], np.exp(-1.0), rtol=1e-5)
     assert isinstance(cache.default_dir(), Path)
+
+
+def test_lowered_program_is_stored_once_and_loaded_by_its_key(tmp_path, monkeypatch):
+    """With the cache on, `lowered_program` stores the lowered program under a digest
+    of its key and arguments' shapes; the same key loads it without tracing, another
+    key or another shape traces afresh, and a damaged file is replaced."""
+    monkeypatch.setattr(cache, "export_dir", lambda: tmp_path)
+    traced = []
+
+    def fn(tree, scale):  # not jitted: every trace runs this body
+        traced.append(1)
+        return {"y": tree["a"] * scale + jnp.sum(tree["b"])}
+
+    args = ({"a": jax.ShapeDtypeStruct((3,), jnp.float64), "b": jax.ShapeDtypeStruct((2,), jnp.float64)},)
+    args += (jax.ShapeDtypeStruct((), jnp.float64),)
+    real = ({"a": np.arange(3.0), "b": np.ones(2)}, np.float64(2.0))
+    want = np.arange(3.0) * 2 + 2
+
+    def run(key, args=args, real=real):
+        return cache.lowered_program(fn, args, key).compile()(*jax.tree_util.tree_leaves(real))["y"]
+
+    np.testing.assert_array_equal(run(("k", np.ones(2))), want)
+    stored = list(tmp_path.glob("*.jaxexport"))
+    assert len(stored) == 1 and len(traced) == 1
+    np.testing.assert_array_equal(run(("k", np.ones(2))), want)
+    assert len(traced) == 1  # loaded, not traced
+    np.testing.assert_array_equal(run(("k", np.array([1.0, 2.0]))), want)  # a constant changed: a new entry
+    longer = ({"a": jax.ShapeDtypeStruct((4,), jnp.float64), "b": args[0]["b"]}, args[1])
+    np.testing.assert_array_equal(
+        run(("k", np.ones(2)), longer, ({"a": np.arange(4.0), "b": np.ones(2)}, 2.0)), [2, 4, 6, 8]
+    )
+    assert len(traced) == 3
+    assert len(list(tmp_path.glob("*.jaxexport"))) == 3
+    stored[0].write_bytes(b"damaged")
+    np.testing.assert_array_equal(run(("k", np.ones(2))), want)
+    assert len(traced) == 4 and stored[0].read_bytes() != b"damaged"
+    monkeypatch.setattr(cache, "export_dir", lambda: None)
+    np.testing.assert_array_equal(run(("k", np.ones(2))), want)  # the cache off: traced, nothing stored
+    assert len(traced) == 5

@@ -107,8 +107,9 @@ def test_chunk_size_does_not_change_rows(reference, tmp_path):
 
 
 def test_chunks_join_into_calls_of_one_unit_up_to_capacity():
-    """The runner joins consecutive chunks of a case and controller into one call of at
-    most `capacity` rollouts (a larger chunk runs alone); the order is kept."""
+    """The runner joins consecutive chunks of a case and controller into the fewest calls
+    of at most `capacity` rollouts, as even as the chunks allow (a larger chunk runs
+    alone); the order is kept."""
     from types import SimpleNamespace
 
     from jaxadapt.sweep.runner import _groups
@@ -116,15 +117,20 @@ def test_chunks_join_into_calls_of_one_unit_up_to_capacity():
     a, b = SimpleNamespace(name="a"), SimpleNamespace(name="b")
     todo = [(a, "adaptive", k, 10 * k, 10 * k + 10) for k in range(5)] + [(a, "frozen", 0, 0, 30)]
     todo += [(b, "adaptive", 0, 0, 10), (b, "adaptive", 2, 20, 30)]  # chunk 1 already stored
+    todo += [(b, "frozen", k, 10 * k, 10 * k + 10) for k in range(4)]
     groups = [[(c.name, ctl, k) for c, ctl, k, *_ in g] for g in _groups(todo, capacity=25)]
     assert groups == [
-        [("a", "adaptive", 0), ("a", "adaptive", 1)],
-        [("a", "adaptive", 2), ("a", "adaptive", 3)],
-        [("a", "adaptive", 4)],
+        [("a", "adaptive", 0), ("a", "adaptive", 1)],  # 50 in three calls: 20, 10, 20 (not 20, 20, 10)
+        [("a", "adaptive", 2)],
+        [("a", "adaptive", 3), ("a", "adaptive", 4)],
         [("a", "frozen", 0)],
         [("b", "adaptive", 0)],
         [("b", "adaptive", 2)],
+        [("b", "frozen", 0), ("b", "frozen", 1)],  # 40 in two calls of 20
+        [("b", "frozen", 2), ("b", "frozen", 3)],
     ]
+    sizes = [sum(stop - start for *_, start, stop in g) for g in _groups(todo[:5], capacity=45)]
+    assert sizes == [20, 30]  # two calls (not 40 and 10), cut at a boundary nearest 25
 
 
 def test_resume_after_crash_gives_identical_table(reference, tmp_path, monkeypatch):
@@ -374,8 +380,10 @@ def test_grid_sweep_summary_and_plots(tmp_path):
     # the cases differ in their base arm only: one compiled program per controller
     runner = Runner(spec)
     for controller in ("adaptive", "frozen"):
-        assert runner.engine_program(spec.cases[0], controller) is runner.engine_program(spec.cases[1], controller)
-    assert runner.engine_program(spec.cases[0], "adaptive") is not runner.engine_program(spec.cases[0], "frozen")
+        assert (
+            runner.engine_program(spec.cases[0], controller)[0] is runner.engine_program(spec.cases[1], controller)[0]
+        )
+    assert runner.engine_program(spec.cases[0], "adaptive")[0] is not runner.engine_program(spec.cases[0], "frozen")[0]
     for name in ("basin", "histograms", "success_by_case"):
         png = tmp_path / "out" / "plots" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -7,7 +7,8 @@ trajectory is ever stored. Two engines compute the same row:
   `SummaryReducer`, which folds every saved time into the row during the
   integration. The design is a compile-time constant of the program (its zeros
   are skipped), so each distinct design compiles once. A call's samples
-  (consecutive chunks of a unit, joined up to `Runner.capacity`) are split
+  (consecutive chunks of a unit, joined into calls of at most `Runner.capacity`,
+  as even as the chunks allow: `_groups`) are split
   evenly over the devices, each device's block padded to a fixed size
   (padding costs nothing), and `lanes` rollouts per device run at once.
 - `"diffrax"`: `jax.vmap(simulate)` with `saveat_fn=trace_fn(loop, design)` and
@@ -21,7 +22,9 @@ queue of `QUEUE_LANES` x `lanes`, the diffrax path's block of `lanes`) is what
 makes a sample's row bitwise the same for any chunk size and device count.
 """
 
+import concurrent.futures
 import functools
+import os
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -32,7 +35,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ..assemble import Design, Initial, initial_state, make_loop
-from ..cache import cacheable_checks
+from ..cache import cacheable_checks, lowered_program
 from ..design import plant_truth
 from ..engine import reduce_batch
 from ..metrics import summarise_trace, summary_reducer, trace_fn
@@ -44,8 +47,9 @@ from .spec import Case, SweepSpec, controller_design
 from .store import DEVIATIONS
 
 AXIS = "samples"
-#: engine rollouts queued per device and call, in lanes (unused places are padding, never integrated)
-QUEUE_LANES = 16
+#: engine rollouts queued per device and call, in lanes (unused places are padding, never
+#: integrated); a longer queue idles less of its lanes at a call's end, and reports less often
+QUEUE_LANES = 32
 #: what a trajectory file keeps of the trace
 TRAJECTORY_KEYS = ("y", "u", "e1", "K_norm", "margin")
 
@@ -149,6 +153,7 @@ class Runner:
         # count) so that every chunk runs the same compiled program, bit for bit
         self.device_block = spec.lanes * QUEUE_LANES
         rep = NamedSharding(self.mesh, PartitionSpec())
+        self._compiled = {}
         self._replicated = {}
         for case in spec.cases:
             for controller in spec.controllers:
@@ -215,22 +220,49 @@ class Runner:
         return {"index": indices, **values, **rows}
 
     def engine_program(self, case: Case, controller: str):
-        """The compiled engine program of a case and controller. It puts each lane's
-        plant in the template's place, so only the plant's structure is compiled in:
-        cases that differ in their base arm alone share one program."""
+        """The engine program of a case and controller, and what it is built from. It
+        puts each lane's plant in the template's place, so only the plant's structure
+        is compiled in: cases that differ in their base arm alone share one program."""
         sc = case.scenario
         design = controller_design(sc.design, controller)
         ts = np.asarray(sc.ts)
         template = make_loop(jax.tree_util.tree_map(np.ones_like, sc.plant), design)
         reducer = summary_reducer(design, ts)
-        return _engine_program(
-            sc.integrator, self.mesh, self.spec.lanes, tuple(ts.tolist()), _Constants((template, reducer))
-        )
+        parts = (sc.integrator, self.mesh, self.spec.lanes, tuple(ts.tolist()), _Constants((template, reducer)))
+        key = ("engine", sc.integrator, len(self.devices), self.devices[0].platform, parts[2:4], (template, reducer))
+        return _engine_program(*parts), key
+
+    def prepare(self, units) -> None:
+        """Compile the engine programs of `units` ((case, controller) pairs) before the
+        first chunk: each is lowered (or loaded, `jaxadapt.cache.lowered_program`) while
+        the one before compiles, and the compiles run side by side, so that on a cold
+        cache they share the machine's cores."""
+        if self.spec.engine != "unrolled":
+            return
+        d, q = len(self.devices), self.device_block
+        sharding = NamedSharding(self.mesh, PartitionSpec(AXIS))
+        futures = {}
+        with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(len(units), os.cpu_count() or 1))) as pool:
+            for case, controller in units:
+                program, key = self.engine_program(case, controller)
+                if program in self._compiled or program in futures:
+                    continue
+                one = self.draw(case, [0])
+                args = jax.tree_util.tree_map(
+                    lambda x: jax.ShapeDtypeStruct((d * q, *x.shape[1:]), x.dtype, sharding=sharding),
+                    (one.plant, one.initial, one.truth),
+                )
+                args = (*args, jax.ShapeDtypeStruct((d,), np.int32, sharding=sharding))
+                futures[program] = pool.submit(lowered_program(program, args, key).compile)
+        self._compiled.update({program: f.result() for program, f in futures.items()})
 
     def _engine_chunk(self, case: Case, controller: str, indices, on_block) -> dict:
         indices = np.asarray(indices)
         drawn = self.draw(case, indices)
-        program = self.engine_program(case, controller)
+        program, _ = self.engine_program(case, controller)
+        if program not in self._compiled:
+            self.prepare([(case, controller)])
+        compiled = self._compiled[program]
         d, q = len(self.devices), self.device_block
         rows = []
         for start in range(0, len(indices), d * q):
@@ -241,7 +273,7 @@ class Runner:
                 [np.concatenate([p, np.repeat(p[-1:] if len(p) else part[-1:], q - len(p))]) for p in pieces]
             )
             block = jax.tree_util.tree_map(lambda x: x[take], (drawn.plant, drawn.initial, drawn.truth))
-            out = _to_host(program(*self._place((*block, counts))))
+            out = _to_host(compiled(*jax.tree_util.tree_leaves(self._place((*block, counts)))))
             keep = np.concatenate([d_ * q + np.arange(c) for d_, c in enumerate(counts)])
             rows.append(jax.tree_util.tree_map(lambda x: x[keep], out))
             if on_block is not None:
@@ -261,23 +293,34 @@ class Runner:
 
 
 def _groups(todo, capacity: int):
-    """Consecutive chunks of one case and controller, joined up to `capacity` rollouts
-    per call (a chunk larger than that runs alone). A row depends only on its sample,
-    so this changes how fast the rows come, never what they are."""
-    group, size = [], 0
+    """Consecutive chunks of one case and controller, joined into calls of at most
+    `capacity` rollouts (a larger chunk runs alone), as even in size as the chunks
+    allow: the lanes of a call idle while its last rollouts finish, so two calls of
+    5,000 waste less than one of 8,000 and one of 2,000. A row depends only on its
+    sample, so this changes how fast the rows come, never what they are."""
+    run = []
     for item in todo:
-        case, controller, _, start, stop = item
-        if group and (
-            (group[0][0].name, group[0][1]) != (case.name, controller)
-            or group[-1][4] != start
-            or size + stop - start > capacity
-        ):
-            yield group
-            group, size = [], 0
-        group.append(item)
-        size += stop - start
-    if group:
-        yield group
+        case, controller, _, start, _ = item
+        if run and ((run[0][0].name, run[0][1]) != (case.name, controller) or run[-1][4] != start):
+            yield from _even(run, capacity)
+            run = []
+        run.append(item)
+    if run:
+        yield from _even(run, capacity)
+
+
+def _even(run, capacity: int):
+    """`run` (consecutive chunks) cut into the fewest contiguous calls of at most
+    `capacity` rollouts (or single chunks), each cut at the chunk boundary nearest
+    an even share."""
+    cum = np.cumsum([stop - start for *_, start, stop in run])
+    for calls in range(max(1, -(-int(cum[-1]) // capacity)), len(run) + 1):
+        cuts = [int(np.argmin(np.abs(cum - cum[-1] * k / calls))) + 1 for k in range(1, calls)]
+        parts = [run[i:j] for i, j in zip([0, *cuts], [*cuts, len(run)])]
+        sizes = [sum(stop - start for *_, start, stop in p) for p in parts]
+        if all(parts) and all(size <= capacity or len(p) == 1 for p, size in zip(parts, sizes)):
+            return parts
+    return [[item] for item in run]
 
 
 def run_sweep(
@@ -302,6 +345,7 @@ def run_sweep(
     runner = Runner(spec, devices)
     todo = [c for c in store.chunks() if not store.has_chunk(c[0].name, c[1], c[2])]
     done = spec.total - sum(stop - start for *_, start, stop in todo)
+    runner.prepare({(case.name, controller): (case, controller) for case, controller, *_ in todo}.values())
     bar = tqdm(
         total=spec.total,
         initial=done,

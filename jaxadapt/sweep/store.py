@@ -293,14 +293,15 @@ class Store:
         return path
 
 
-def _cell(key, v) -> str:
+def _cells(key, column) -> list[str]:
+    values = np.asarray(column).tolist()
     if key in BOOLS:
-        return "True" if v else "False"
+        return ["True" if v else "False" for v in values]
     if key in INTS:
-        return str(int(v))
-    if isinstance(v, str | np.str_):
-        return str(v)
-    return repr(float(v))  # shortest round-trip form: the csv holds the exact float64
+        return [str(int(v)) for v in values]
+    if np.asarray(column).dtype.kind in "US":
+        return [str(v) for v in values]
+    return [repr(float(v)) for v in values]  # shortest round-trip form: the csv holds the exact float64
 
 
 def table_csv(rows: dict) -> str:
@@ -308,9 +309,7 @@ def table_csv(rows: dict) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(list(rows))
-    n = len(rows["index"])
-    for i in range(n):
-        w.writerow([_cell(k, rows[k][i]) for k in rows])
+    w.writerows(zip(*(_cells(k, v) for k, v in rows.items())))
     return buf.getvalue()
 
 
