@@ -17,10 +17,10 @@ load. The cache key is jax's own (the program, the jax/jaxlib version, the
 compile options and the device), so a change of code or version simply misses.
 
 A sweep's engine programs are also kept traced (`lowered_program`: `jax.export`, in
-`exported/` of the same directory, not under the size cap, a few hundred KB each),
-because tracing one takes seconds; their key is a digest of what they are built from
-and of the source files they run, so an edit of the package or of a plant's file
-traces afresh.
+`exported/` of the same directory, the `MAX_EXPORTED` most recently used, a few
+hundred KB each), because tracing one takes seconds. Their key is a digest of what
+they are built from and of the source files they run, so an edit of the package or
+of a plant's file traces afresh.
 """
 
 import contextlib
@@ -121,6 +121,8 @@ def _evict_check_traces(_errors) -> None:
 
 #: the exported programs' folder, inside the compilation cache's directory
 EXPORTED = "exported"
+#: the most recently used exported programs kept there
+MAX_EXPORTED = 200
 
 
 def lowered_program(fn, args, key) -> "jax.stages.Lowered":
@@ -152,6 +154,7 @@ def lowered_program(fn, args, key) -> "jax.stages.Lowered":
     path = folder / f"{h.hexdigest()}.jaxexport"
     try:
         exported = jax.export.deserialize(bytearray(path.read_bytes()))
+        os.utime(path)  # recently used: kept by the pruning below
     except Exception:  # absent, unreadable or damaged: trace it (again)
         exported = jax.export.export(flat)(*leaves)
         try:
@@ -159,6 +162,8 @@ def lowered_program(fn, args, key) -> "jax.stages.Lowered":
             tmp = path.with_suffix(f".{os.getpid()}.tmp")
             tmp.write_bytes(exported.serialize())
             os.replace(tmp, path)
+            for old in sorted(folder.glob("*.jaxexport"), key=lambda f: f.stat().st_mtime)[:-MAX_EXPORTED]:
+                old.unlink(missing_ok=True)  # programs of older code and settings
         except OSError:  # an unwritable cache: the program still runs, traced each time
             pass
     return jax.jit(exported.call).lower(*leaves)

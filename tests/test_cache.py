@@ -1,6 +1,7 @@
 """The command line's compilation cache (jaxadapt.cache): where it lives, how it is
 switched off, and that tracing a cacheable program leaves diffrax's checks raising."""
 
+import os
 from pathlib import Path
 
 import diffrax
@@ -93,3 +94,16 @@ def test_lowered_program_is_stored_once_and_loaded_by_its_key(tmp_path, monkeypa
     monkeypatch.setattr(cache, "export_dir", lambda: None)
     np.testing.assert_array_equal(run(("k", np.ones(2))), want)  # the cache off: traced, nothing stored
     assert len(traced) == 5
+
+
+def test_exported_programs_are_pruned_to_the_most_recently_used(tmp_path, monkeypatch):
+    monkeypatch.setattr(cache, "export_dir", lambda: tmp_path)
+    monkeypatch.setattr(cache, "MAX_EXPORTED", 2)
+    args = (jax.ShapeDtypeStruct((2,), jnp.float64),)
+    for k in range(3):
+        cache.lowered_program(lambda x: x + 1.0, args, ("prune", k))
+        if k == 0:
+            first = next(tmp_path.glob("*.jaxexport"))
+            os.utime(first, (1.0, 1.0))  # long unused
+    files = list(tmp_path.glob("*.jaxexport"))
+    assert len(files) == 2 and first not in files
