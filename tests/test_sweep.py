@@ -106,6 +106,18 @@ def test_chunk_size_does_not_change_rows(reference, tmp_path):
     assert len(list((tmp_path / "out" / "chunks").glob("*.npz"))) == 4  # 2 chunks x 2 controllers
 
 
+def test_stored_programs_give_the_rows_of_traced_ones(reference, tmp_path, monkeypatch):
+    """A sweep loads its engine programs from the disk (`jaxadapt.cache.lowered_program`)
+    when they were stored before, as the reference's were; traced afresh with nothing
+    stored, they give the same table, byte for byte."""
+    from jaxadapt import cache
+
+    assert cache.export_dir() is not None and list(cache.export_dir().glob("*.jaxexport"))
+    monkeypatch.setattr(cache, "export_dir", lambda: None)
+    run_sweep(load_spec(write_sweep(tmp_path, 64)), tmp_path / "out", progress=False, plots=False)
+    assert (tmp_path / "out" / "rollouts.csv").read_text() == reference
+
+
 def test_chunks_join_into_calls_of_one_unit_up_to_capacity():
     """The runner joins consecutive chunks of a case and controller into the fewest calls
     of at most `capacity` rollouts, as even as the chunks allow (a larger chunk runs
