@@ -158,9 +158,13 @@ def lowered_program(fn, args, key) -> "jax.stages.Lowered":
     except Exception:  # absent, unreadable or damaged: trace it (again)
         exported = jax.export.export(flat)(*leaves)
         try:
+            blob = exported.serialize()
+        except Exception:  # cannot be stored (e.g. no flatbuffers): run it as traced
+            return jax.jit(exported.call).lower(*leaves)
+        try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(f".{os.getpid()}.tmp")
-            tmp.write_bytes(exported.serialize())
+            tmp.write_bytes(blob)
             os.replace(tmp, path)
             for old in sorted(folder.glob("*.jaxexport"), key=lambda f: f.stat().st_mtime)[:-MAX_EXPORTED]:
                 old.unlink(missing_ok=True)  # programs of older code and settings

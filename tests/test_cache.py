@@ -91,9 +91,12 @@ def test_lowered_program_is_stored_once_and_loaded_by_its_key(tmp_path, monkeypa
     stored[0].write_bytes(b"damaged")
     np.testing.assert_array_equal(run(("k", np.ones(2))), want)
     assert len(traced) == 4 and stored[0].read_bytes() != b"damaged"
+    monkeypatch.setattr(jax.export.Exported, "serialize", lambda self: (_ for _ in ()).throw(ImportError("no")))
+    np.testing.assert_array_equal(run(("k", np.ones(3))), want)  # cannot be stored: runs, nothing written
+    assert len(traced) == 5 and len(list(tmp_path.glob("*.jaxexport"))) == 3
     monkeypatch.setattr(cache, "export_dir", lambda: None)
     np.testing.assert_array_equal(run(("k", np.ones(2))), want)  # the cache off: traced, nothing stored
-    assert len(traced) == 5
+    assert len(traced) == 6
 
 
 def test_exported_programs_are_pruned_to_the_most_recently_used(tmp_path, monkeypatch):
