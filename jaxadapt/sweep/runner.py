@@ -345,7 +345,6 @@ def run_sweep(
     runner = Runner(spec, devices)
     todo = [c for c in store.chunks() if not store.has_chunk(c[0].name, c[1], c[2])]
     done = spec.total - sum(stop - start for *_, start, stop in todo)
-    runner.prepare({(case.name, controller): (case, controller) for case, controller, *_ in todo}.values())
     bar = tqdm(
         total=spec.total,
         initial=done,
@@ -356,6 +355,11 @@ def run_sweep(
         smoothing=0.1,
     )
     try:
+        units = {(case.name, controller): (case, controller) for case, controller, *_ in todo}
+        if units and spec.engine == "unrolled":
+            bar.set_postfix_str(f"compiling {len(units)} program(s), or loading them from the cache")
+            runner.prepare(units.values())
+            bar.unpause()  # the rate and the time left count the rollouts only
         for group in _groups(todo, runner.capacity):
             case, controller, first, begin = group[0][:4]
             last, end = group[-1][2], group[-1][4]
