@@ -147,30 +147,36 @@ def lowered_program(fn, args, key) -> "jax.stages.Lowered":
     if folder is None:
         return flat.lower(*leaves)
     h = hashlib.sha256()
-    for part in (_versions(), _sources(key, args), str(treedef), _fingerprint(key)):
+    from .unroll import _Constants
+
+    for part in (_versions(), _sources(key, args), str(treedef), _Constants(key)._key):
         h.update(part if isinstance(part, bytes) else repr(part).encode())
     for x in leaves:
         h.update(repr((x.shape, x.dtype.str, getattr(x, "sharding", None))).encode())
     path = folder / f"{h.hexdigest()}.jaxexport"
     try:
         exported = jax.export.deserialize(bytearray(path.read_bytes()))
-        os.utime(path)  # recently used: kept by the pruning below
+        os.utime(path)  # recently used: kept by the pruning in `_store`
     except Exception:  # absent, unreadable or damaged: trace it (again)
         exported = jax.export.export(flat)(*leaves)
-        try:
-            blob = exported.serialize()
-        except Exception:  # cannot be stored (e.g. no flatbuffers): run it as traced
-            return jax.jit(exported.call).lower(*leaves)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".{os.getpid()}.tmp")
-            tmp.write_bytes(blob)
-            os.replace(tmp, path)
-            for old in sorted(folder.glob("*.jaxexport"), key=lambda f: f.stat().st_mtime)[:-MAX_EXPORTED]:
-                old.unlink(missing_ok=True)  # programs of older code and settings
-        except OSError:  # an unwritable cache: the program still runs, traced each time
-            pass
+        _store(exported, path)
     return jax.jit(exported.call).lower(*leaves)
+
+
+def _store(exported, path: Path) -> None:
+    """Write `exported` at `path` atomically and prune the folder to the `MAX_EXPORTED`
+    most recently used; a program that cannot be stored (no flatbuffers, an unwritable
+    cache) still runs, traced in each process."""
+    try:
+        blob = exported.serialize()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_bytes(blob)
+        os.replace(tmp, path)
+        for old in sorted(path.parent.glob("*.jaxexport"), key=lambda f: f.stat().st_mtime)[:-MAX_EXPORTED]:
+            old.unlink(missing_ok=True)  # programs of older code and settings
+    except Exception:
+        pass
 
 
 def export_dir() -> Path | None:
@@ -189,22 +195,6 @@ def _versions() -> tuple:
     import jaxlib
 
     return (jax.__version__, jaxlib.__version__, equinox.__version__, diffrax.__version__, jax.config.jax_enable_x64)
-
-
-def _fingerprint(obj):
-    """A hashable description of `obj` by value (array leaves as their bytes)."""
-    import jax
-    import numpy as np
-
-    leaves, treedef = jax.tree_util.tree_flatten(obj)
-    parts = [str(treedef)]
-    for x in leaves:
-        if isinstance(x, np.ndarray | np.generic | jax.Array):
-            x = np.asarray(x)
-            parts.append((x.shape, x.dtype.str, x.tobytes()))
-        else:
-            parts.append(repr(x))
-    return tuple(parts)
 
 
 def _sources(*trees) -> bytes:

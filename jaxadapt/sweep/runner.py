@@ -229,7 +229,15 @@ class Runner:
         template = make_loop(jax.tree_util.tree_map(np.ones_like, sc.plant), design)
         reducer = summary_reducer(design, ts)
         parts = (sc.integrator, self.mesh, self.spec.lanes, tuple(ts.tolist()), _Constants((template, reducer)))
-        key = ("engine", sc.integrator, len(self.devices), self.devices[0].platform, parts[2:4], (template, reducer))
+        key = (
+            "engine",
+            sc.integrator,
+            len(self.devices),
+            self.devices[0].platform,
+            self.spec.lanes,
+            parts[3],
+            parts[4].tree,
+        )
         return _engine_program(*parts), key
 
     def prepare(self, units) -> None:
@@ -237,8 +245,6 @@ class Runner:
         first chunk: each is lowered (or loaded, `jaxadapt.cache.lowered_program`) while
         the one before compiles, and the compiles run side by side, so that on a cold
         cache they share the machine's cores."""
-        if self.spec.engine != "unrolled":
-            return
         d, q = len(self.devices), self.device_block
         sharding = NamedSharding(self.mesh, PartitionSpec(AXIS))
         futures = {}

@@ -294,12 +294,13 @@ class Store:
 
 
 def _cells(key, column) -> list[str]:
-    values = np.asarray(column).tolist()
+    column = np.asarray(column)
+    values = column.tolist()
     if key in BOOLS:
         return ["True" if v else "False" for v in values]
     if key in INTS:
         return [str(int(v)) for v in values]
-    if np.asarray(column).dtype.kind in "US":
+    if column.dtype.kind in "US":
         return [str(v) for v in values]
     return [repr(float(v)) for v in values]  # shortest round-trip form: the csv holds the exact float64
 
