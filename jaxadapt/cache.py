@@ -16,9 +16,10 @@ a start-up is many small programs, each of which costs more to compile than to
 load. The cache key is jax's own (the program, the jax/jaxlib version, the
 compile options and the device), so a change of code or version simply misses.
 
-A sweep's engine programs are also kept traced (`lowered_program`: `jax.export`, in
-`exported/` of the same directory, the `MAX_EXPORTED` most recently used, a few
-hundred KB each), because tracing one takes seconds. Their key is a digest of what
+A sweep's engine programs and a scenario's solve are also kept traced
+(`lowered_program`: `jax.export`, in `exported/` of the same directory, the
+`MAX_EXPORTED` most recently used, a few hundred KB each), because tracing one takes
+seconds. Their key is a digest of what
 they are built from and of the source files they run, so an edit of the package or
 of a plant's file traces afresh.
 """
@@ -161,6 +162,19 @@ def lowered_program(fn, args, key) -> "jax.stages.Lowered":
         exported = jax.export.export(flat)(*leaves)
         _store(exported, path)
     return jax.jit(exported.call).lower(*leaves)
+
+
+def storable_outputs(*classes) -> None:
+    """Let `lowered_program` store programs whose outputs contain these NamedTuple
+    classes (`jax.export` serialises only the pytree nodes registered with it; a
+    program with another node in its output still runs, unstored)."""
+    import jax
+
+    for cls in classes:
+        try:
+            jax.export.register_namedtuple_serialization(cls, serialized_name=f"{cls.__module__}.{cls.__qualname__}")
+        except ValueError:  # registered already
+            pass
 
 
 def _store(exported, path: Path) -> None:

@@ -6,24 +6,47 @@ import jax
 import numpy as np
 
 from .assemble import initial_state, make_loop
-from .cache import cacheable_checks
+from .cache import cacheable_checks, lowered_program, storable_outputs
+from .closed_loop import ClosedLoopState
 from .files import write_npz
 from .metrics import Summary, summarise_trace, trace_fn
+from .observer import ObserverState
+from .regulator import RegulatorState
 from .scenario import Scenario
 from .simulate import Rollout, simulate
 
+storable_outputs(ClosedLoopState, ObserverState, RegulatorState, Summary)
 
-@eqx.filter_jit
-def _solve(plant, design, initial, ts, integrator, truth):
+
+def _solve(integrator, plant, design, initial, ts, truth):
     loop = make_loop(plant, design)
     # never differentiated: ForwardMode's plain while loop traces faster than the checkpointed one (same arithmetic)
-    rollout = simulate(loop, initial_state(loop, initial), ts, integrator, adjoint=diffrax.ForwardMode())
+    r = simulate(loop, initial_state(loop, initial), ts, integrator, adjoint=diffrax.ForwardMode())
     f = trace_fn(loop, design)
-    trace = jax.vmap(f)(rollout.ts, rollout.states)
-    r = rollout
+    trace = jax.vmap(f)(r.ts, r.states)
     summary = summarise_trace(r.ts, trace, r.valid, f(r.t_final, r.final), r.status, r.t_final, r.num_steps, truth)
     signals = {k: getattr(trace, k) for k in ("y", "u", "e1")}
-    return rollout, signals, trace.margin, summary
+    # the Rollout's fields, not the Module: the program's outputs are then storable
+    return (r.ts, r.states, r.valid, r.final, r.t_final, r.status, r.num_steps), signals, trace.margin, summary
+
+
+#: compiled solves of this process, by integrator and argument structure
+_PROGRAMS: dict = {}
+
+
+def _program(integrator, args):
+    """The compiled solve for `args`' structure and shapes: traced once per process,
+    or loaded traced from the cache's directory (`lowered_program`), so that a second
+    `jaxadapt simulate` of the same shapes neither traces nor compiles."""
+    shapes = jax.tree_util.tree_map(
+        lambda x: jax.ShapeDtypeStruct(np.shape(x), jax.typeof(x).dtype, weak_type=jax.typeof(x).weak_type), args
+    )
+    memo = (integrator, jax.tree_util.tree_structure(shapes), tuple(jax.tree_util.tree_leaves(shapes)))
+    if memo not in _PROGRAMS:
+        fn = lambda *a: _solve(integrator, *a)  # noqa: E731
+        with cacheable_checks():  # the save grid is validated by the scenario loader
+            _PROGRAMS[memo] = lowered_program(fn, shapes, ("solve", integrator)).compile()
+    return _PROGRAMS[memo]
 
 
 class Result(eqx.Module):
@@ -38,11 +61,9 @@ class Result(eqx.Module):
 
 def run(scenario: Scenario) -> Result:
     """Simulate a scenario on its own settings."""
-    with cacheable_checks():  # the save grid is validated by the scenario loader
-        rollout, sig, margin, summary = _solve(
-            scenario.plant, scenario.design, scenario.initial, scenario.ts, scenario.integrator, scenario.truth
-        )
-    return Result(jax.device_get(rollout), jax.device_get(sig), np.asarray(margin), jax.device_get(summary))
+    args = (scenario.plant, scenario.design, scenario.initial, np.asarray(scenario.ts), scenario.truth)
+    fields, sig, margin, summary = jax.device_get(_program(scenario.integrator, args)(*jax.tree_util.tree_leaves(args)))
+    return Result(Rollout(*fields), sig, np.asarray(margin), summary)
 
 
 def save_npz(path, result: Result, loop_matrices) -> None:

@@ -110,3 +110,33 @@ def test_exported_programs_are_pruned_to_the_most_recently_used(tmp_path, monkey
             os.utime(first, (1.0, 1.0))  # long unused
     files = list(tmp_path.glob("*.jaxexport"))
     assert len(files) == 2 and first not in files
+
+
+def test_a_scenario_s_solve_is_stored_and_loads_with_identical_results(tmp_path, monkeypatch):
+    """`jaxadapt.run.run` stores its traced solve (outputs of NamedTuples, storable); a
+    later process (here: an emptied in-process table) loads it without tracing, and the
+    loaded, the stored and the plain traced programs give the same bits."""
+    import jaxadapt.run as run_mod
+    from jaxadapt.scenario import from_dict
+
+    scenario = from_dict({"plant": {"q0": [0.5, -0.3]}, "simulation": {"t1": 2.0, "save_dt": 0.1}})
+    leaves = lambda result: jax.tree_util.tree_leaves(  # noqa: E731
+        (result.rollout, result.signals, result.margin, result.summary)
+    )
+    monkeypatch.setattr(run_mod, "_PROGRAMS", {})
+    monkeypatch.setattr(cache, "export_dir", lambda: None)
+    plain = leaves(run_mod.run(scenario))  # traced, not stored
+    assert not list(tmp_path.glob("*.jaxexport"))
+
+    monkeypatch.setattr(cache, "export_dir", lambda: tmp_path)
+    monkeypatch.setattr(run_mod, "_PROGRAMS", {})
+    stored = leaves(run_mod.run(scenario))
+    assert len(list(tmp_path.glob("*.jaxexport"))) == 1
+
+    monkeypatch.setattr(run_mod, "_PROGRAMS", {})
+    monkeypatch.setattr(run_mod, "_solve", lambda *a: pytest.fail("traced again instead of loaded"))
+    loaded = leaves(run_mod.run(scenario))
+    assert len(plain) == len(stored) == len(loaded) > 20
+    for a, b, c in zip(plain, stored, loaded, strict=True):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(b, c)
