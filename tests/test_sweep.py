@@ -389,13 +389,14 @@ def test_grid_sweep_summary_and_plots(tmp_path):
         lo, hi = g["success_wilson95"]
         assert lo <= g["success_rate"] <= hi
     assert {p["case"] for p in on_disk["paired"]} == {"nominal", "perturbed"}
-    # the cases differ in their base arm only: one compiled program per controller
+    # the cases differ in their base arm only, the controllers in the adaptation's
+    # gains only (arguments of the program): one compiled program for all four
     runner = Runner(spec)
-    for controller in ("adaptive", "frozen"):
-        assert (
-            runner.engine_program(spec.cases[0], controller)[0] is runner.engine_program(spec.cases[1], controller)[0]
-        )
-    assert runner.engine_program(spec.cases[0], "adaptive")[0] is not runner.engine_program(spec.cases[0], "frozen")[0]
+    programs = {(c.name, k): runner.engine_program(c, k) for c in spec.cases for k in ("adaptive", "frozen")}
+    assert len({id(p) for p, _, _ in programs.values()}) == 1
+    adaptive, frozen = programs["nominal", "adaptive"][2], programs["nominal", "frozen"][2]
+    assert len(adaptive) == len(frozen) > 0 and all(np.all(np.asarray(v) == 0) for v in frozen)
+    assert not any(np.all(np.asarray(v) == 0) for v in adaptive)
     for name in ("basin", "histograms", "success_by_case"):
         png = tmp_path / "out" / "plots" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

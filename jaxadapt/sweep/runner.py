@@ -6,7 +6,9 @@ trajectory is ever stored. Two engines compute the same row:
 - `"unrolled"` (the default): `jaxadapt.engine.simulate_batch` with the
   `SummaryReducer`, which folds every saved time into the row during the
   integration. The design is a compile-time constant of the program (its zeros
-  are skipped), so each distinct design compiles once. A call's samples
+  are skipped), except the adaptation's gains, in which the controllers differ:
+  they are arguments, so the adaptive and frozen controllers of a design share
+  one program, traced and compiled once. A call's samples
   (consecutive chunks of a unit, joined into calls of at most `Runner.capacity`,
   as even as the chunks allow: `_groups`) are split
   evenly over the devices, each device's block padded to a fixed size
@@ -43,7 +45,7 @@ from ..scenario import Scenario
 from ..simulate import Integrator, save_times, simulate
 from ..unroll import _Constants
 from .samplers import draw_batch
-from .spec import Case, SweepSpec, controller_design
+from .spec import CONTROLLERS, Case, SweepSpec, controller_design
 from .store import DEVIATIONS
 
 AXIS = "samples"
@@ -110,16 +112,22 @@ def _program(integrator: Integrator, mesh: Mesh):
 
 
 @functools.cache
-def _engine_program(integrator: Integrator, mesh: Mesh, lanes: int, ts: tuple, constants: _Constants):
-    template, reducer = constants.tree
+def _engine_program(integrator: Integrator, mesh: Mesh, lanes: int, ts: tuple, constants: _Constants, varying: tuple):
+    """The engine's sweep program. `constants` holds the template loop and reducer;
+    their leaves at the positions `varying` are the program's last argument instead
+    (replicated), so that controllers differing only there share one program."""
+    leaves, treedef = jax.tree_util.tree_flatten(constants.tree)
 
-    def local(plants, initials, truth, count):
+    def local(plants, initials, truth, count, values):
+        tree = dict(enumerate(leaves)) | dict(zip(varying, values, strict=True))
+        template, reducer = jax.tree_util.tree_unflatten(treedef, [tree[i] for i in range(len(leaves))])
         loop = eqx.tree_at(lambda lp: lp.plant, template, plants)
         state0 = jax.vmap(lambda i: initial_state(template, i))(initials)
         return reduce_batch(loop, state0, ts, integrator, reducer, lanes=lanes, truth=truth, count=count[0])._asdict()
 
     batch = PartitionSpec(AXIS)
-    sharded = jax.shard_map(local, mesh=mesh, in_specs=(batch,) * 4, out_specs=batch, check_vma=False)
+    in_specs = (batch,) * 4 + (PartitionSpec(),)
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=in_specs, out_specs=batch, check_vma=False)
     return jax.jit(sharded)
 
 
@@ -154,14 +162,14 @@ class Runner:
         self.device_block = spec.lanes * QUEUE_LANES
         rep = NamedSharding(self.mesh, PartitionSpec())
         self._compiled = {}
+        self._engines = {}
         self._replicated = {}
         for case in spec.cases:
             for controller in spec.controllers:
                 design = controller_design(case.scenario.design, controller)
                 self._replicated[case.name, controller] = jax.device_put((design, jnp.asarray(case.scenario.ts)), rep)
 
-    def draw(self, case: Case, indices) -> Drawn:
-        """Samples `indices` of `case`, drawn `lanes` at a time (a fixed compiled batch)."""
+    def _sampler(self, case: Case) -> Callable:
         sc = case.scenario
         at_rest = isinstance(sc.config["observer"]["x_hat_init"], str)
 
@@ -169,7 +177,11 @@ class Runner:
             args = (case.sampler, sc.plant, sc.initial, sc.nominal, sc.design.A, sc.design.C, idx)
             return _draw(*args, seed=self.spec.seed, at_rest=at_rest)
 
-        lanes = self.spec.lanes
+        return fn
+
+    def draw(self, case: Case, indices) -> Drawn:
+        """Samples `indices` of `case`, drawn `lanes` at a time (a fixed compiled batch)."""
+        fn, lanes = self._sampler(case), self.spec.lanes
         indices = np.asarray(indices)
         padded = np.concatenate([indices, np.repeat(indices[-1:], (-len(indices)) % lanes)])
         parts = [jax.device_get(fn(jnp.asarray(padded[i : i + lanes]))) for i in range(0, len(padded), lanes)]
@@ -220,25 +232,32 @@ class Runner:
         return {"index": indices, **values, **rows}
 
     def engine_program(self, case: Case, controller: str):
-        """The engine program of a case and controller, and what it is built from. It
-        puts each lane's plant in the template's place, so only the plant's structure
-        is compiled in: cases that differ in their base arm alone share one program."""
-        sc = case.scenario
-        design = controller_design(sc.design, controller)
-        ts = np.asarray(sc.ts)
-        template = make_loop(jax.tree_util.tree_map(np.ones_like, sc.plant), design)
-        reducer = summary_reducer(design, ts)
-        parts = (sc.integrator, self.mesh, self.spec.lanes, tuple(ts.tolist()), _Constants((template, reducer)))
-        key = (
-            "engine",
-            sc.integrator,
-            len(self.devices),
-            self.devices[0].platform,
-            self.spec.lanes,
-            parts[3],
-            parts[4].tree,
-        )
-        return _engine_program(*parts), key
+        """The engine program of a case and controller, what it is built from, and its
+        controller's arguments. It puts each lane's plant in the template's place, so
+        only the plant's structure is compiled in: cases that differ in their base arm
+        alone share one program. The controllers' templates differ in the adaptation's
+        gains only (`controller_design`); those leaves are arguments, so the
+        controllers of a case share one program too (it traces and compiles once)."""
+        if case.name not in self._engines:
+            sc = case.scenario
+            ts = np.asarray(sc.ts)
+            ones = jax.tree_util.tree_map(np.ones_like, sc.plant)
+            trees = {}
+            for c in CONTROLLERS:  # all of them, whichever the spec runs: the same program
+                design = controller_design(sc.design, c)
+                trees[c] = (make_loop(ones, design), summary_reducer(design, ts))
+            flat = {c: jax.tree_util.tree_flatten(t) for c, t in trees.items()}
+            (leaves, treedef), *others = flat.values()
+            if any(td != treedef for _, td in others):  # pragma: no cover - controllers of other structures
+                raise ValueError("the controllers' loops differ in structure")
+            varying = tuple(i for i, x in enumerate(leaves) if any(not np.array_equal(x, ls[i]) for ls, _ in others))
+            constants = _Constants(next(iter(trees.values())))
+            parts = (sc.integrator, self.mesh, self.spec.lanes, tuple(ts.tolist()), constants, varying)
+            key = ("engine", sc.integrator, len(self.devices), self.devices[0].platform, *parts[2:4], constants.tree)
+            values = {c: tuple(ls[i] for i in varying) for c, (ls, _) in flat.items()}
+            self._engines[case.name] = (_engine_program(*parts), (*key, varying), values)
+        program, key, values = self._engines[case.name]
+        return program, key, values[controller]
 
     def prepare(self, units) -> None:
         """Compile the engine programs of `units` ((case, controller) pairs) before the
@@ -250,25 +269,31 @@ class Runner:
         futures = {}
         with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(len(units), os.cpu_count() or 1))) as pool:
             for case, controller in units:
-                program, key = self.engine_program(case, controller)
+                program, key, values = self.engine_program(case, controller)
                 if program in self._compiled or program in futures:
                     continue
-                one = self.draw(case, [0])
+                # shapes only: the samplers compile below, beside the engine programs
+                one = jax.eval_shape(self._sampler(case), np.zeros(self.spec.lanes, np.asarray(0).dtype))
                 args = jax.tree_util.tree_map(
                     lambda x: jax.ShapeDtypeStruct((d * q, *x.shape[1:]), x.dtype, sharding=sharding),
                     (one.plant, one.initial, one.truth),
                 )
-                args = (*args, jax.ShapeDtypeStruct((d,), np.int32, sharding=sharding))
+                rep = NamedSharding(self.mesh, PartitionSpec())
+                values = tuple(jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=rep) for v in map(jnp.asarray, values))
+                args = (*args, jax.ShapeDtypeStruct((d,), np.int32, sharding=sharding), values)
                 futures[program] = pool.submit(lowered_program(program, args, key).compile)
+            for case in {case.name: case for case, _ in units}.values():
+                self.draw(case, [0])
         self._compiled.update({program: f.result() for program, f in futures.items()})
 
     def _engine_chunk(self, case: Case, controller: str, indices, on_block) -> dict:
         indices = np.asarray(indices)
         drawn = self.draw(case, indices)
-        program, _ = self.engine_program(case, controller)
+        program, _, values = self.engine_program(case, controller)
         if program not in self._compiled:
             self.prepare([(case, controller)])
         compiled = self._compiled[program]
+        values = jax.device_put(tuple(map(jnp.asarray, values)), NamedSharding(self.mesh, PartitionSpec()))
         d, q = len(self.devices), self.device_block
         rows = []
         for start in range(0, len(indices), d * q):
@@ -279,7 +304,7 @@ class Runner:
                 [np.concatenate([p, np.repeat(p[-1:] if len(p) else part[-1:], q - len(p))]) for p in pieces]
             )
             block = jax.tree_util.tree_map(lambda x: x[take], (drawn.plant, drawn.initial, drawn.truth))
-            out = _to_host(compiled(*jax.tree_util.tree_leaves(self._place((*block, counts)))))
+            out = _to_host(compiled(*jax.tree_util.tree_leaves((self._place((*block, counts)), values))))
             keep = np.concatenate([d_ * q + np.arange(c) for d_, c in enumerate(counts)])
             rows.append(jax.tree_util.tree_map(lambda x: x[keep], out))
             if on_block is not None:
