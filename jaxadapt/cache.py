@@ -159,7 +159,10 @@ def lowered_program(fn, args, key) -> "jax.stages.Lowered":
         exported = jax.export.deserialize(bytearray(path.read_bytes()))
         os.utime(path)  # recently used: kept by the pruning in `_store`
     except Exception:  # absent, unreadable or damaged: trace it (again)
-        exported = jax.export.export(flat)(*leaves)
+        try:
+            exported = jax.export.export(flat)(*leaves)
+        except Exception:  # not exportable (a plant's host callback, say): lowered as usual, unstored
+            return flat.lower(*leaves)
         _store(exported, path)
     return jax.jit(exported.call).lower(*leaves)
 

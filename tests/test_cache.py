@@ -97,6 +97,11 @@ def test_lowered_program_is_stored_once_and_loaded_by_its_key(tmp_path, monkeypa
     monkeypatch.setattr(cache, "export_dir", lambda: None)
     np.testing.assert_array_equal(run(("k", np.ones(2))), want)  # the cache off: traced, nothing stored
     assert len(traced) == 6
+    monkeypatch.setattr(cache, "export_dir", lambda: tmp_path)
+    host = lambda tree, scale: fn(tree, jax.pure_callback(np.float64, jax.ShapeDtypeStruct((), jnp.float64), scale))  # noqa: E731
+    got = cache.lowered_program(host, args, ("callback",)).compile()(*jax.tree_util.tree_leaves(real))["y"]
+    np.testing.assert_array_equal(got, want)  # a host callback cannot be exported: runs, nothing written
+    assert len(list(tmp_path.glob("*.jaxexport"))) == 3
 
 
 def test_exported_programs_are_pruned_to_the_most_recently_used(tmp_path, monkeypatch):
