@@ -1,7 +1,7 @@
 """Tuning (issue 4): parametrisations, gradient against finite differences, the
 certificate channel, optimiser steps, no recompilation, resume, the CLI.
 
-Every gradient test shares one compiled `loss_and_grad` (same problem statics)."""
+Every gradient test shares the compiled programs of `loss_and_grad` (same problem statics)."""
 
 import argparse
 import csv
@@ -28,6 +28,7 @@ from jaxadapt.tune.train import (
     CHECKPOINT,
     PREVIOUS,
     CheckpointError,
+    _block_parts,
     _Damaged,
     _load_latest,
     _read_checkpoint,
@@ -259,10 +260,10 @@ from jaxadapt.tune import objective, validate
 from jaxadapt.tune.config import load_problem
 from jaxadapt.tune.train import loss_and_grad
 enable_cache()
-objective.BLOCK = 1  # 4 blocks of one rollout: on 2 devices, 2 each
+objective.BLOCK = 8  # 4 blocks of 8 rollouts: on 2 devices, 2 each (one shard_map differed here)
 problem = load_problem(sys.argv[1])
 params, static = eqx.partition(problem.tunable, problem.spec)
-batch = objective.make_batch(problem.sampler, problem.base, 5, jnp.arange(4))
+batch = objective.make_batch(problem.sampler, problem.base, 5, jnp.arange(32))
 every = jax.devices
 for n in (2, 1):
     jax.devices = lambda *a, n=n: every(*a)[:n]
@@ -383,9 +384,7 @@ def trained(problem, tmp_path_factory):
         problem,
         out,
         progress=False,
-        callback=lambda it, row: sizes.append(
-            (loss_and_grad._cached._cache_size(), apply_update._cached._cache_size())
-        ),
+        callback=lambda it, row: sizes.append((_block_parts._cached._cache_size(), apply_update._cached._cache_size())),
     )
     return result, sizes, out
 

@@ -232,6 +232,14 @@ def replicated(n: int) -> NamedSharding:
     return NamedSharding(batch_mesh(n), PartitionSpec())
 
 
+def split_blocks(batch: Batch) -> list[Batch]:
+    """`batch` as its blocks (`_blocks`), the last padded with copies of its last rollout."""
+    n = batch.K_factor.shape[0]
+    block, nb = _blocks(n)
+    take = np.minimum(np.arange(nb * block), n - 1)
+    return [jax.tree_util.tree_map(lambda x: x[take[b * block : (b + 1) * block]], batch) for b in range(nb)]
+
+
 def _rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reducer_fn, switch=None, lanes=None):
     """Run `batch` from the tuned constants through the engine, in blocks of at
     most `BLOCK` rollouts (`_blocks`) shared by the devices (`jax.shard_map`).
@@ -240,7 +248,10 @@ def _rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reduce
     the device count: each block gets its own copy of the constants (stacked
     outside the devices' work), so reverse mode returns one gradient per block,
     and those are summed outside it in one fixed order. The devices used are the
-    most that divide the number of blocks evenly (a short batch is one block)."""
+    most that divide the number of blocks evenly (a short batch is one block).
+    The forward loss is bitwise the same on any device count; its gradient is not
+    quite (docs/tuning.md): `jaxadapt.tune.train.loss_and_grad` differentiates the
+    blocks one program call at a time instead."""
     n = batch.K_factor.shape[0]
     block, nb = _blocks(n)
     take = np.minimum(np.arange(nb * block), n - 1)  # the last block padded with copies of the last rollout
@@ -279,6 +290,21 @@ def _block_rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, 
     return finish_batch(loop, r, reducer, ts, loop_axes=axes)
 
 
+def block_parts(tunable: Tunable, block: Batch, ts: tuple, integrator: Integrator, objective: Objective) -> CostParts:
+    """The per-rollout parts of one block (`split_blocks`): what `batch_loss` computes
+    of each block, for `jaxadapt.tune.train.loss_and_grad`, which differentiates the
+    blocks one at a time."""
+    ts = np.asarray(ts)
+    return _block_rollouts(tunable, block, ts, integrator, lambda d: cost_reducer(d, ts, objective), None, None)
+
+
+def loss_of_parts(parts: CostParts, objective: Objective) -> Scalar:
+    """The batch's loss from its rollouts' parts (`batch_loss`)."""
+    w = objective.certificate_weight
+    penalty = jnp.where(w > 0, w * jnp.mean(objective.saturate(parts.certificate)), 0.0)
+    return aggregate(parts.cost, objective.cvar_alpha) + penalty
+
+
 def check_output_matrix(C) -> None:
     """The engine's certificate margin is plain arithmetic for at most 3 outputs
     (`design.lambda_max_sym`)."""
@@ -305,6 +331,4 @@ def batch_loss(
     unsaturated it would outweigh the whole batch's J in value and gradient. With a
     zero weight the term is dropped (not 0 x inf = NaN)."""
     parts = _rollouts(tunable, batch, ts, integrator, lambda d: cost_reducer(d, ts, objective), switch)
-    w = objective.certificate_weight
-    penalty = jnp.where(w > 0, w * jnp.mean(objective.saturate(parts.certificate)), 0.0)
-    return aggregate(parts.cost, objective.cvar_alpha) + penalty, parts
+    return loss_of_parts(parts, objective), parts

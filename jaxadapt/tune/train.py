@@ -1,4 +1,4 @@
-"""The optax loop: one jitted gradient of the batch objective per iteration, a
+"""The optax loop: one gradient of the batch objective per iteration, a
 checkpoint after every iteration (atomic, so a kill never leaves half a file),
 resume from the last checkpoint, `history.csv` and a loss curve.
 
@@ -6,12 +6,14 @@ Each checkpoint holds the sha256 of its contents; the one before it is kept as
 `checkpoint.prev.npz`. A resume that finds the latest damaged (truncated,
 zeroed, bit-flipped) says so on stderr and falls back to the previous one.
 
-The expensive program (`loss_and_grad`) and the cheap optax update are jitted
-separately, at module level, with hashable static arguments: a second step, a
-second `train` call on the same problem, or a resumed run reuse the compiled
-programs (`tests/test_tune.py` counts the cache entries).
+The expensive programs (a block's forward and reverse pass, `loss_and_grad`) and
+the cheap optax update are jitted separately, at module level, with hashable
+static arguments: a second step, a second `train` call on the same problem, or a
+resumed run reuse the compiled programs (`tests/test_tune.py` counts the cache
+entries).
 """
 
+import concurrent.futures
 import csv
 import functools
 import hashlib
@@ -29,7 +31,7 @@ import optax
 from ..errors import CheckpointError
 from ..files import atomic_write, npz_bytes, rotate_write, set_aside
 from .config import Problem
-from .objective import CostParts, batch_loss, make_batch, replicated
+from .objective import CostParts, batch_mesh, block_parts, loss_of_parts, make_batch, replicated, split_blocks
 from .params import Tunable
 
 CHECKPOINT = "checkpoint.npz"
@@ -41,14 +43,66 @@ HISTORY = "history.csv"
 
 
 @eqx.filter_jit
+def _block_parts(params, static, block, ts, integrator, objective):
+    return block_parts(eqx.combine(params, static), block, ts, integrator, objective)
+
+
+@eqx.filter_jit
+def _loss_and_cotangent(parts, objective):
+    return jax.value_and_grad(loss_of_parts, allow_int=True)(parts, objective)
+
+
+@eqx.filter_jit
+def _block_sum(grads):
+    total = grads[0]
+    for g in grads[1:]:
+        total = jax.tree_util.tree_map(jnp.add, total, g)
+    return total
+
+
 def loss_and_grad(params, static, batch, ts, integrator, objective):
-    """(loss, per-rollout parts, gradient w.r.t. the trained leaves); `ts` a tuple (static)."""
+    """(loss, per-rollout parts, gradient w.r.t. the trained leaves) of `batch_loss`;
+    `ts` a tuple (static).
 
-    def f(p):
-        return batch_loss(eqx.combine(p, static), batch, ts, integrator, objective)
+    Bitwise the same on any number of devices: each block of the batch
+    (`split_blocks`) is one call of one single-device program, its forward pass and
+    then its reverse pass (`jax.vjp`), the blocks dealt to the devices in turn (they
+    run side by side); the parts, the loss and the sum of the blocks' gradients (in
+    block order) are computed on the first device. (One program over all blocks,
+    `jax.shard_map` over the devices, gave gradients that differed in the last bits
+    between 1 and 2 devices: docs/tuning.md.) The outputs lie where `replicated`
+    says."""
+    n = batch.K_factor.shape[0]
+    devices = list(batch_mesh(n).devices.flat)
+    blocks = split_blocks(batch)
+    size = blocks[0].K_factor.shape[0]
 
-    (loss, parts), grads = eqx.filter_value_and_grad(f, has_aux=True)(params)
-    return loss, parts, grads
+    def block_fn(p, b):
+        return _block_parts(p, static, b, ts, integrator, objective)
+
+    def forward(i):
+        return jax.vjp(block_fn, *jax.device_put((params, blocks[i]), devices[i % len(devices)]))
+
+    # a thread per device: each device's blocks are dispatched beside the other's
+    with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
+        passes = list(pool.map(forward, range(len(blocks))))
+    outs = jax.device_put([out for out, _ in passes], devices[0])
+    parts = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:n], *outs)
+    loss, cotangent = _loss_and_cotangent(parts, objective)
+
+    def block_cotangent(x, i):
+        if x.dtype == jax.dtypes.float0:  # integer parts (status, steps)
+            return np.zeros((size, *x.shape[1:]), x.dtype)
+        x = jnp.concatenate([x, jnp.zeros((len(blocks) * size - n, *x.shape[1:]), x.dtype)])
+        return jax.device_put(x[i * size : (i + 1) * size], devices[i % len(devices)])
+
+    def reverse(i):
+        return passes[i][1](jax.tree_util.tree_map(lambda x: block_cotangent(x, i), cotangent))[0]
+
+    with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
+        grads = list(pool.map(reverse, range(len(blocks))))
+    grads = _block_sum(jax.device_put(grads, devices[0]))
+    return jax.device_put((loss, parts, grads), replicated(n))
 
 
 @eqx.filter_jit
