@@ -11,6 +11,7 @@ import time
 import tomllib
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -397,6 +398,14 @@ def test_grid_sweep_summary_and_plots(tmp_path):
     adaptive, frozen = programs["nominal", "adaptive"][2], programs["nominal", "frozen"][2]
     assert len(adaptive) == len(frozen) > 0 and all(np.all(np.asarray(v) == 0) for v in frozen)
     assert not any(np.all(np.asarray(v) == 0) for v in adaptive)
+    # a case's draws are kept for its next controller (read-only), and are what a new draw gives
+    first = runner.draw(spec.cases[0], [0, 1, 2])
+    assert runner.draw(spec.cases[0], [0, 1, 2]) is first
+    assert not any(x.flags.writeable for x in jax.tree_util.tree_leaves(first))
+    runner.draw(spec.cases[1], [0])  # another case: the first's draws are dropped
+    again = runner.draw(spec.cases[0], [0, 1, 2])
+    assert again is not first
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(first), jax.tree_util.tree_leaves(again)))
     for name in ("basin", "histograms", "success_by_case"):
         png = tmp_path / "out" / "plots" / f"{name}.png"
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -52,6 +52,8 @@ AXIS = "samples"
 #: engine rollouts queued per device and call, in lanes (unused places are padding, never
 #: integrated); a longer queue idles less of its lanes at a call's end, and reports less often
 QUEUE_LANES = 32
+#: samples of one case whose draws are kept for its other controllers (about 0.5 KB each for the arm)
+KEEP_DRAWN = 200_000
 #: what a trajectory file keeps of the trace
 TRAJECTORY_KEYS = ("y", "u", "e1", "K_norm", "margin")
 
@@ -164,6 +166,7 @@ class Runner:
         self._compiled = {}
         self._engines = {}
         self._replicated = {}
+        self._drawn_case, self._drawn = None, {}
         for case in spec.cases:
             for controller in spec.controllers:
                 design = controller_design(case.scenario.design, controller)
@@ -180,12 +183,22 @@ class Runner:
         return fn
 
     def draw(self, case: Case, indices) -> Drawn:
-        """Samples `indices` of `case`, drawn `lanes` at a time (a fixed compiled batch)."""
-        fn, lanes = self._sampler(case), self.spec.lanes
+        """Samples `indices` of `case`, drawn `lanes` at a time (a fixed compiled batch).
+        The current case's draws are kept, read-only (up to `KEEP_DRAWN` samples): its
+        next controller runs the same samples in the same calls."""
         indices = np.asarray(indices)
+        if self._drawn_case != case.name:
+            self._drawn_case, self._drawn = case.name, {}
+        if (key := indices.tobytes()) in self._drawn:
+            return self._drawn[key]
+        fn, lanes = self._sampler(case), self.spec.lanes
         padded = np.concatenate([indices, np.repeat(indices[-1:], (-len(indices)) % lanes)])
         parts = [jax.device_get(fn(jnp.asarray(padded[i : i + lanes]))) for i in range(0, len(padded), lanes)]
-        return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[: len(indices)], *parts)
+        drawn = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[: len(indices)], *parts)
+        if sum(len(k) for k in self._drawn) + len(key) <= KEEP_DRAWN * indices.itemsize:
+            jax.tree_util.tree_map(lambda x: x.setflags(write=False), drawn)
+            self._drawn[key] = drawn
+        return drawn
 
     @property
     def capacity(self) -> int:
