@@ -232,12 +232,19 @@ def replicated(n: int) -> NamedSharding:
     return NamedSharding(batch_mesh(n), PartitionSpec())
 
 
-def split_blocks(batch: Batch) -> list[Batch]:
-    """`batch` as its blocks (`_blocks`), the last padded with copies of its last rollout."""
+def _stacked_blocks(batch: Batch) -> Batch:
+    """`batch` as (blocks, block size, ...) (`_blocks`), the last block padded with
+    copies of its last rollout."""
     n = batch.K_factor.shape[0]
     block, nb = _blocks(n)
     take = np.minimum(np.arange(nb * block), n - 1)
-    return [jax.tree_util.tree_map(lambda x: x[take[b * block : (b + 1) * block]], batch) for b in range(nb)]
+    return jax.tree_util.tree_map(lambda x: x[take].reshape(nb, block, *x.shape[1:]), batch)
+
+
+def split_blocks(batch: Batch) -> list[Batch]:
+    """`batch` as a list of its blocks (`_stacked_blocks`)."""
+    stacked = _stacked_blocks(batch)
+    return [jax.tree_util.tree_map(lambda x: x[b], stacked) for b in range(stacked.K_factor.shape[0])]
 
 
 def _rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reducer_fn, switch=None, lanes=None):
@@ -254,8 +261,7 @@ def _rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reduce
     blocks one program call at a time instead."""
     n = batch.K_factor.shape[0]
     block, nb = _blocks(n)
-    take = np.minimum(np.arange(nb * block), n - 1)  # the last block padded with copies of the last rollout
-    blocks = jax.tree_util.tree_map(lambda x: x[take].reshape(nb, block, *x.shape[1:]), batch)
+    blocks = _stacked_blocks(batch)
     sharding = replicated(n)
     params, static = eqx.partition(tunable, eqx.is_array)
     whole = lambda tree: jax.lax.with_sharding_constraint(tree, sharding)  # noqa: E731
