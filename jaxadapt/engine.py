@@ -3,8 +3,10 @@
 Every step of the solver (the stages of `ClosedLoop.vector_field`, the error norm,
 the step-size rule, the divergence test) and every fold of a saved time into a
 rollout's reductions is evaluated in the unrolled batch-last layout of
-`jaxadapt.unroll` (arithmetic on `(lanes,)` rows). The equations are those of the
-one vector field; this module only decides the order in which they run.
+`jaxadapt.unroll` (arithmetic on `(lanes,)` rows); the step's linear combinations
+of its stages, being the same arithmetic on every entry, run on whole leaves. The
+equations are those of the one vector field; this module only decides the order in
+which they run.
 
 - `simulate_batch`: per-rollout adaptive (or fixed) steps, finished lanes refilled
   from a queue, and streaming reductions at the solver's dense output on a save grid
@@ -121,6 +123,32 @@ def _combine(y, h, coeffs, ks):
         return y
     return jax.tree_util.tree_map(
         lambda y_, *k_: y_ + h * sum(a * kk for (a, _), kk in zip(terms, k_)), y, *[k for _, k in terms]
+    )
+
+
+def _combine_leaves(y, h, coeffs, ks):
+    """`_combine` on whole batch-last leaves, with the arithmetic the unrolled evaluator
+    gives it (`jaxadapt.unroll`: a_j k_j, or k_j for a_j = 1 and -k_j for -1, summed in
+    index order, then y + h sum; h sum for y None): the same bits from a few array
+    operations per leaf instead of a few per state entry (a sweep's engine program
+    compiled in 6.5-6.9 s instead of 9.1-9.5 s with a step's combinations unrolled)."""
+    terms = []
+    for a, k in zip(map(float, coeffs), ks):
+        if a != 0.0:
+            terms.append(jax.tree_util.tree_map(lambda x: x if a == 1.0 else -x if a == -1.0 else a * x, k))
+    if not terms:
+        return y
+    total = terms[0]
+    for t in terms[1:]:
+        total = jax.tree_util.tree_map(jnp.add, total, t)
+    step = jax.tree_util.tree_map(lambda x: h * x, total)
+    return step if y is None else jax.tree_util.tree_map(jnp.add, y, step)
+
+
+def _any_nan(tree) -> jax.Array:
+    """Per rollout (the last axis): is any entry of a batch-last pytree NaN?"""
+    return jnp.any(
+        jnp.stack([jnp.isnan(x).reshape(-1, x.shape[-1]).any(0) for x in jax.tree_util.tree_leaves(tree)]), 0
     )
 
 
@@ -279,44 +307,34 @@ def simulate_batch(
         loop_, _ = split.rebuild(shared_, per_)
         return field(loop_, t, y)
 
-    def close(shared_, per_, tprev, tnext, y, ks, running, acc, t_save):
-        """The rest of a step attempt, given its stages `ks` (stacked): the solution,
-        the error estimate and the step-size rule, the divergence test; members not
-        `running` keep their values. With a reducer, also the accumulator with saved
-        time `t_save` folded in at the step's interpolant (the caller keeps it only if
-        the step is accepted and contains t_save: fused into the step, the fold costs
-        no extra pass over the lanes)."""
+    def close(shared_, per_, tprev, tnext, y, ks, y1, ratio, running, acc, t_save):
+        """The rest of a step attempt, given its stages `ks` (stacked), solution `y1` and
+        error estimate scaled by the tolerances, `ratio`: the step-size rule (its RMS
+        norm summed here, as before: XLA fuses a product into a following sum, so where
+        the sum is evaluated decides its last bits) and the divergence test. With a
+        reducer, also the accumulator with saved time `t_save` folded in at the step's
+        interpolant (the caller keeps it only if the step is accepted and contains
+        t_save: fused into the step, the fold costs no extra pass over the lanes)."""
         loop_, reducer_ = split.rebuild(shared_, per_)
         h = tnext - tprev
         ks = [jax.tree_util.tree_map(lambda K: K[j], ks) for j in range(stages)]
-        k1 = ks[0]
-        y1 = _combine(y, h, tableau.b_sol, ks)
-        err = _combine(jax.tree_util.tree_map(jnp.zeros_like, y), h, tableau.b_error, ks)
         if fixed:
-            keep = running
-            dt_next = h
-        else:
-            nan = jnp.any(jnp.stack([jnp.any(jnp.isnan(x)) for x in jax.tree_util.tree_leaves(y1)]))
-            y1c = jax.tree_util.tree_map(lambda a, b: jnp.where(nan, a, b), y, y1)
-            scaled = _rms(
-                jax.tree_util.tree_map(
-                    lambda e, a, b: e / (atol + jnp.maximum(jnp.abs(a), jnp.abs(b)) * rtol), err, y, y1c
-                )
-            )
+            keep, dt_next = running, h
+        else:  # diffrax's PIDController (I-control) on the RMS norm of the scaled error
+            scaled = _rms(ratio)
             keep = (scaled < 1) & running
             factor = jnp.clip(0.9 * (1 / scaled) ** (1 / order), jnp.where(keep, 1.0, 0.2), jnp.where(keep, 10.0, 0.9))
             dt_next = jnp.minimum(h * factor, h_cap)
         stop = keep & diverged(loop_, y1, integrator)
-        sel = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(keep, u, v), a, b)  # noqa: E731
         folded = reducer_.update(loop_, acc, t_save, _dense(solver, tprev, h, y, y1, ks, t_save)) if reducing else None
-        return sel(y1, y), (sel(ks[-1], k1) if fsal else k1), keep, stop, dt_next, folded
+        return keep, stop, dt_next, folded
 
     # every per-rollout computation runs on rows of width L: the same vector code for
     # every lane, whatever n (a rollout's bits do not depend on its batch)
     by_lanes = n % L == 0 and n > L
     first_bl = batch_last(first, split.flags(True), L if by_lanes else n)
     stage_bl = batch_last(stage, split.flags(True, True), L)
-    close_bl = batch_last(close, split.flags(True, True, True, True, True, True, True), L)
+    close_bl = batch_last(close, split.flags(True, True, True, True, True, True, True, True, True), L)
     stages = len(tableau.c) + 1
 
     def attempt_bl(shared_, per_, tprev, tnext, y, k1, running, acc, t_save):
@@ -339,7 +357,19 @@ def simulate_batch(
 
         ks = jax.tree_util.tree_map(lambda k: jnp.zeros((stages, *k.shape), k.dtype).at[0].set(k), k1)
         ks = lax.fori_loop(1 if fsal else 0, stages, body, ks)
-        return close_bl(shared_, per_, tprev, tnext, y, ks, running, acc, t_save)
+        # the step's linear combinations and selections on whole leaves; the rest per entry
+        k = [jax.tree_util.tree_map(lambda K: K[j], ks) for j in range(stages)]
+        y1 = _combine_leaves(y, h, tableau.b_sol, k)
+        err = _combine_leaves(None, h, tableau.b_error, k)
+        ratio = None
+        if not fixed:
+            nan = _any_nan(y1)
+            y1c = jax.tree_util.tree_map(lambda a, b: jnp.where(nan, a, b), y, y1)
+            scale = lambda e, a, b: e / (atol + jnp.maximum(jnp.abs(a), jnp.abs(b)) * rtol)  # noqa: E731
+            ratio = jax.tree_util.tree_map(scale, err, y, y1c)
+        keep, stop, dt_next, folded = close_bl(shared_, per_, tprev, tnext, y, ks, y1, ratio, running, acc, t_save)
+        sel = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(keep, u, v), a, b)  # noqa: E731
+        return sel(y1, y), (sel(k[-1], k1) if fsal else k1), keep, stop, dt_next, folded
 
     y_all = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), state0)
     if by_lanes:
