@@ -117,21 +117,12 @@ def _rms(tree):
 
 
 def _combine(y, h, coeffs, ks):
-    """y + h sum_j coeffs_j k_j over pytrees, skipping zero coefficients."""
-    terms = [(float(a), k) for a, k in zip(coeffs, ks) if float(a) != 0.0]
-    if not terms:
-        return y
-    return jax.tree_util.tree_map(
-        lambda y_, *k_: y_ + h * sum(a * kk for (a, _), kk in zip(terms, k_)), y, *[k for _, k in terms]
-    )
-
-
-def _combine_leaves(y, h, coeffs, ks):
-    """`_combine` on whole batch-last leaves, with the arithmetic the unrolled evaluator
-    gives it (`jaxadapt.unroll`: a_j k_j, or k_j for a_j = 1 and -k_j for -1, summed in
-    index order, then y + h sum; h sum for y None): the same bits from a few array
-    operations per leaf instead of a few per state entry (a sweep's engine program
-    compiled in 6.5-6.9 s instead of 9.1-9.5 s with a step's combinations unrolled)."""
+    """y + h sum_j coeffs_j k_j over pytrees (h sum for y None), skipping zero
+    coefficients, with the arithmetic the unrolled evaluator (`jaxadapt.unroll`) gives
+    it: a_j k_j (k_j for a_j = 1, -k_j for -1) summed in index order. So it gives the
+    same bits per rollout and on whole batch-last leaves, where a step's combinations
+    run: a few array operations per leaf instead of a few per state entry (a sweep's
+    engine program compiled in 6.5-6.9 s instead of 9.1-9.5 s with them unrolled)."""
     terms = []
     for a, k in zip(map(float, coeffs), ks):
         if a != 0.0:
@@ -163,7 +154,7 @@ def _rk_step(f, tableau, t, h, y, k1):
     for a, c in zip(tableau.a_lower, tableau.c):
         ks.append(barrier(f(t + float(c) * h, barrier(_combine(y, h, a, ks)))))
     y1 = _combine(y, h, tableau.b_sol, ks)
-    err = _combine(jax.tree_util.tree_map(jnp.zeros_like, y), h, tableau.b_error, ks)
+    err = _combine(None, h, tableau.b_error, ks)
     return y1, err, ks
 
 
@@ -308,16 +299,15 @@ def simulate_batch(
         return field(loop_, t, y)
 
     def close(shared_, per_, tprev, tnext, y, ks, y1, ratio, running, acc, t_save):
-        """The rest of a step attempt, given its stages `ks` (stacked), solution `y1` and
+        """The rest of a step attempt, given its stages `ks` (a list), solution `y1` and
         error estimate scaled by the tolerances, `ratio`: the step-size rule (its RMS
-        norm summed here, as before: XLA fuses a product into a following sum, so where
-        the sum is evaluated decides its last bits) and the divergence test. With a
+        norm summed here, per entry: XLA fuses a product into the sum that follows it,
+        so where the sum is evaluated decides its last bits) and the divergence test. With a
         reducer, also the accumulator with saved time `t_save` folded in at the step's
         interpolant (the caller keeps it only if the step is accepted and contains
         t_save: fused into the step, the fold costs no extra pass over the lanes)."""
         loop_, reducer_ = split.rebuild(shared_, per_)
         h = tnext - tprev
-        ks = [jax.tree_util.tree_map(lambda K: K[j], ks) for j in range(stages)]
         if fixed:
             keep, dt_next = running, h
         else:  # diffrax's PIDController (I-control) on the RMS norm of the scaled error
@@ -359,15 +349,15 @@ def simulate_batch(
         ks = lax.fori_loop(1 if fsal else 0, stages, body, ks)
         # the step's linear combinations and selections on whole leaves; the rest per entry
         k = [jax.tree_util.tree_map(lambda K: K[j], ks) for j in range(stages)]
-        y1 = _combine_leaves(y, h, tableau.b_sol, k)
-        err = _combine_leaves(None, h, tableau.b_error, k)
+        y1 = _combine(y, h, tableau.b_sol, k)
+        err = _combine(None, h, tableau.b_error, k)
         ratio = None
         if not fixed:
             nan = _any_nan(y1)
             y1c = jax.tree_util.tree_map(lambda a, b: jnp.where(nan, a, b), y, y1)
             scale = lambda e, a, b: e / (atol + jnp.maximum(jnp.abs(a), jnp.abs(b)) * rtol)  # noqa: E731
             ratio = jax.tree_util.tree_map(scale, err, y, y1c)
-        keep, stop, dt_next, folded = close_bl(shared_, per_, tprev, tnext, y, ks, y1, ratio, running, acc, t_save)
+        keep, stop, dt_next, folded = close_bl(shared_, per_, tprev, tnext, y, k, y1, ratio, running, acc, t_save)
         sel = lambda a, b: jax.tree_util.tree_map(lambda u, v: jnp.where(keep, u, v), a, b)  # noqa: E731
         return sel(y1, y), (sel(k[-1], k1) if fsal else k1), keep, stop, dt_next, folded
 
