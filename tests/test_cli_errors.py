@@ -269,7 +269,9 @@ def test_no_traceback_in_a_real_process(tmp_path):
         (["simulate", "adir", "--out", "r.npz"], "is a directory"),
         (["sweep", "sweep.toml", "--out", "o", "--devices", "-1"], "--devices"),
     ):
-        p = subprocess.run([sys.executable, "-m", "jaxadapt.cli", *args], capture_output=True, text=True, cwd=tmp_path)
+        p = subprocess.run(
+            [sys.executable, "-m", "jaxadapt.cli", *args], capture_output=True, text=True, cwd=tmp_path, timeout=600
+        )
         assert p.returncode == 2 and words in p.stderr and "Traceback" not in p.stderr, p.stderr
 
 
@@ -293,7 +295,7 @@ def test_sweep_and_tune_use_every_core_by_default(monkeypatch):
     )
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     p = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env={**env, "JAX_PLATFORMS": "cpu"}
+        [sys.executable, "-c", code], capture_output=True, text=True, env={**env, "JAX_PLATFORMS": "cpu"}, timeout=600
     )
     assert p.stdout.strip() == str(os.cpu_count()), p.stderr
 

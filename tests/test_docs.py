@@ -29,7 +29,9 @@ def test_readme_snippet_prints_a_named_status():
     # (diffrax's checks as NaNs, so that its programs are cached; a NaN fails below)
     prelude = "from jaxadapt.cache import enable_cache\nenable_cache()\n"
     env = {**os.environ, "EQX_ON_ERROR": "nan"}
-    p = subprocess.run([sys.executable, "-c", prelude + snippet], capture_output=True, text=True, cwd=ROOT, env=env)
+    p = subprocess.run(
+        [sys.executable, "-c", prelude + snippet], capture_output=True, text=True, cwd=ROOT, env=env, timeout=600
+    )
     assert p.returncode == 0, p.stderr
     status, settling = p.stdout.split()
     assert status == "ok" and 0 < float(settling) < 20

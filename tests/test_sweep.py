@@ -7,6 +7,7 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import time
 import tomllib
 from pathlib import Path
@@ -370,14 +371,19 @@ def test_wilson_interval():
     assert lo == pytest.approx(0.998162, abs=1e-5) and hi == pytest.approx(0.999457, abs=1e-5)
 
 
-def test_grid_sweep_summary_and_plots(tmp_path):
+def test_grid_sweep_summary_and_plots(tmp_path, monkeypatch):
     raw = tomllib.loads(SWEEP.format(base=FIG5.as_posix(), chunk=64, controllers='["adaptive", "frozen"]'))
     raw["sweep"].pop("n")
     raw["sweep"]["trajectories"] = 2
     raw["sample"] = {"q0": "grid", "q0_low": [-0.3, -0.3], "q0_high": [0.3, 2.5], "q0_num": [2, 2]}
     raw["cases"] = {"nominal": {}, "perturbed": {"scenario": {"plant": {"L1": 0.7, "L2": 1.3, "M1": 1.3, "M2": 0.7}}}}
     spec = from_spec_dict(raw, ".")
+    threads, real_draw = set(), Runner.draw
+    monkeypatch.setattr(Runner, "draw", lambda self, *a: threads.add(threading.get_ident()) or real_draw(self, *a))
     summary = run_sweep(spec, tmp_path / "out", progress=False)
+    # the two cases' samples are drawn in the calling thread only: drawn in two threads
+    # at once, they deadlocked XLA's CPU client (Runner.prepare)
+    assert threads == {threading.get_ident()}
     rows = read_table(tmp_path / "out" / "rollouts.csv")
     assert len(rows["index"]) == 16
     assert set(rows["L1"][rows["case"] == "perturbed"]) == {0.7}

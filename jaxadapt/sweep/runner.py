@@ -275,16 +275,12 @@ class Runner:
     def prepare(self, units) -> None:
         """Compile the engine programs of `units` ((case, controller) pairs) before the
         first chunk: each is lowered (or loaded, `jaxadapt.cache.lowered_program`) while
-        the one before compiles, and the compiles run side by side (the samplers' from
-        the start, while the engine programs are traced), so that on a cold cache they
-        share the machine's cores."""
+        the one before compiles, and the compiles run side by side, so that on a cold
+        cache they share the machine's cores."""
         d, q = len(self.devices), self.device_block
         sharding = NamedSharding(self.mesh, PartitionSpec(AXIS))
         futures = {}
-        cases = {case.name: case for case, _ in units}.values()
-        with concurrent.futures.ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 1)) as pool:
-            # the samplers first: they compile while the engine programs are traced
-            draws = [pool.submit(self.draw, case, [0]) for case in cases]
+        with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(len(units), os.cpu_count() or 1))) as pool:
             for case, controller in units:
                 program, key, values = self.engine_program(case, controller)
                 if program in self._compiled or program in futures:
@@ -299,8 +295,10 @@ class Runner:
                 values = tuple(jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=rep) for v in map(jnp.asarray, values))
                 args = (*args, jax.ShapeDtypeStruct((d,), np.int32, sharding=sharding), values)
                 futures[program] = pool.submit(lowered_program(program, args, key).compile)
-            for f in draws:
-                f.result()
+            # the draws run here, one at a time: two executions of the sampler at once
+            # (in two threads) deadlocked XLA's CPU client, neither returning
+            for case in {case.name: case for case, _ in units}.values():
+                self.draw(case, [0])
         self._compiled.update({program: f.result() for program, f in futures.items()})
 
     def _engine_chunk(self, case: Case, controller: str, indices, on_block) -> dict:
