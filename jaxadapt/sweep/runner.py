@@ -295,8 +295,8 @@ class Runner:
                 values = tuple(jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=rep) for v in map(jnp.asarray, values))
                 args = (*args, jax.ShapeDtypeStruct((d,), np.int32, sharding=sharding), values)
                 futures[program] = pool.submit(lowered_program(program, args, key).compile)
-            # the draws run here, one at a time: two executions of the sampler at once
-            # (in two threads) deadlocked XLA's CPU client, neither returning
+            # the draws run here, one at a time: the sampler run in two threads at once
+            # hangs XLA's CPU client (benchmarks/repro_thread_deadlock.py)
             for case in {case.name: case for case, _ in units}.values():
                 self.draw(case, [0])
         self._compiled.update({program: f.result() for program, f in futures.items()})
