@@ -12,7 +12,8 @@ paths, in one run (issue 8).
    scales its time to the full file (said so in the table; an estimate, which on
    2026-12-17 was 35 % off: the default runs the whole file).
 2. The engine's cost per rollout-step with the sweep's metrics folded in against
-   without (in-process, one device, the same rollouts).
+   without (in-process, one device, the same rollouts, the sweep's lanes), and the
+   steps and wall time each takes.
 3. One tuning gradient of `sweeps/tune.toml`'s loss for 1024 rollouts of 10 s against
    the forward loss of the same rollouts, with compile times and peak memory.
 4. `jaxadapt tune` wall time per iteration with batches of 512 (from history.csv).
@@ -23,7 +24,6 @@ Writes benchmarks/results/commands.{json,md}. Start-up is benchmarks/startup.py.
 import argparse
 import json
 import os
-import platform
 import resource
 import shutil
 import subprocess
@@ -32,6 +32,8 @@ import tempfile
 import time
 import tomllib
 from pathlib import Path
+
+from bench_throughput import cpu_model
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
@@ -122,6 +124,10 @@ def bench_sweeps(quick: bool, diffrax_n: int | None, work: Path) -> dict:
     return out
 
 
+#: alternating timed runs of each engine in the metrics section
+ROUNDS = 3
+
+
 def bench_metrics(quick: bool) -> dict:
     """Engine with and without the SummaryReducer on the same rollouts (one device)."""
     import dataclasses
@@ -139,13 +145,13 @@ def bench_metrics(quick: bool) -> dict:
     spec = load_spec(REPO / "sweeps" / "perturb30.toml")
     case = spec.cases[0]
     sc = case.scenario
-    N, L = (512, 128) if quick else (2048, 256)
+    N, L = (512 if quick else 2048), spec.lanes  # the sweep's own lanes
     runner = Runner(dataclasses.replace(spec, chunk=N), devices=jax.devices()[:1])
     drawn = runner.draw(case, np.arange(N))
     ts = np.asarray(sc.ts)
     template = make_loop(sc.plant, sc.design)
     axes = plant_axes(template)
-    rows = []
+    rows, programs = [], []
     for label, reducer in (("without metrics", None), ("with the sweep's metrics", summary_reducer(sc.design, ts))):
 
         def program(plants, initials, reducer=reducer):
@@ -157,26 +163,27 @@ def bench_metrics(quick: bool) -> dict:
         t0 = time.perf_counter()
         compiled = jax.jit(program).lower(drawn.plant, drawn.initial).compile()
         compile_s = time.perf_counter() - t0
-        best = float("inf")
-        for _ in range(2):
+        rows.append({"engine": label, "N": N, "lanes": L, "t1": float(ts[-1]), "compile_s": compile_s})
+        programs.append(compiled)
+    # the two alternate, best of ROUNDS each: the machine's speed drifts over minutes
+    for _ in range(ROUNDS):
+        for r, run in zip(rows, programs):
             t0 = time.perf_counter()
-            steps, _ = jax.block_until_ready(compiled(drawn.plant, drawn.initial))
-            best = min(best, time.perf_counter() - t0)
-        steps = int(np.sum(steps))
-        rows.append(
-            {
-                "engine": label,
-                "N": N,
-                "lanes": L,
-                "t1": float(ts[-1]),
-                "compile_s": compile_s,
-                "wall_s": best,
-                "steps": steps,
-                "us_per_rollout_step": best / steps * 1e6,
-            }
+            steps, _ = jax.block_until_ready(run(drawn.plant, drawn.initial))
+            r["wall_s"] = min(r.get("wall_s", np.inf), time.perf_counter() - t0)
+            r["steps"] = int(np.sum(steps))
+    for r in rows:
+        r["us_per_rollout_step"] = r["wall_s"] / r["steps"] * 1e6
+        print(
+            r["engine"], f"{r['us_per_rollout_step']:.3f} us/rollout-step, compile {r['compile_s']:.1f} s", flush=True
         )
-        print(label, f"{rows[-1]['us_per_rollout_step']:.3f} us/rollout-step, compile {compile_s:.1f} s", flush=True)
-    return {"rows": rows, "ratio": rows[1]["us_per_rollout_step"] / rows[0]["us_per_rollout_step"]}
+    without, with_ = rows
+    return {
+        "rows": rows,
+        "ratio": with_["us_per_rollout_step"] / without["us_per_rollout_step"],
+        "steps_ratio": with_["steps"] / without["steps"],
+        "wall_ratio": with_["wall_s"] / without["wall_s"],
+    }
 
 
 def peak_rss_mb() -> float:
@@ -302,15 +309,21 @@ def markdown(res: dict) -> str:
     lines += [
         "## Metrics inside the engine",
         "",
-        "| engine | N | lanes | compile s | wall s | us / rollout-step |",
-        "|---|---|---|---|---|---|",
+        "| engine | N | lanes | compile s | wall s | steps | us / rollout-step |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in m["rows"]:
         lines.append(
             f"| {r['engine']} | {r['N']} | {r['lanes']} | {r['compile_s']:.1f} | {r['wall_s']:.2f} "
-            f"| {r['us_per_rollout_step']:.3f} |"
+            f"| {r['steps']} | {r['us_per_rollout_step']:.3f} |"
         )
-    lines += ["", f"Ratio with / without metrics: {m['ratio']:.2f} (target 1.3).", ""]
+    lines += ["", f"Ratio with / without metrics, per rollout-step: {m['ratio']:.2f} (target 1.3)."]
+    if "wall_ratio" in m:
+        lines += [
+            f"With the metrics a rollout also takes {m['steps_ratio']:.2f}x the steps (a step holds at most one "
+            f"saved time, so it is capped at the save interval, docs/sweeps.md): wall time {m['wall_ratio']:.2f}x."
+        ]
+    lines += [""]
     g = res["gradient"]
     lines += [
         "## One tuning gradient",
@@ -359,7 +372,7 @@ def main(argv=None):
     res = {
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "quick": a.quick,
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; jax {jax.__version__}; "
+        "machine": f"{cpu_model()}, {os.cpu_count()} cores; jax {jax.__version__}; "
         f"load average at start {os.getloadavg()}",
     }
     with tempfile.TemporaryDirectory() as tmp:
