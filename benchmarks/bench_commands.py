@@ -163,14 +163,16 @@ def bench_metrics(quick: bool) -> dict:
         t0 = time.perf_counter()
         compiled = jax.jit(program).lower(drawn.plant, drawn.initial).compile()
         compile_s = time.perf_counter() - t0
-        rows.append({"engine": label, "N": N, "lanes": L, "t1": float(ts[-1]), "compile_s": compile_s})
+        rows.append(
+            {"engine": label, "N": N, "lanes": L, "t1": float(ts[-1]), "compile_s": compile_s, "wall_s": np.inf}
+        )
         programs.append(compiled)
     # the two alternate, best of ROUNDS each: the machine's speed drifts over minutes
     for _ in range(ROUNDS):
         for r, run in zip(rows, programs):
             t0 = time.perf_counter()
             steps, _ = jax.block_until_ready(run(drawn.plant, drawn.initial))
-            r["wall_s"] = min(r.get("wall_s", np.inf), time.perf_counter() - t0)
+            r["wall_s"] = min(r["wall_s"], time.perf_counter() - t0)
             r["steps"] = int(np.sum(steps))
     for r in rows:
         r["us_per_rollout_step"] = r["wall_s"] / r["steps"] * 1e6
@@ -317,13 +319,13 @@ def markdown(res: dict) -> str:
             f"| {r['engine']} | {r['N']} | {r['lanes']} | {r['compile_s']:.1f} | {r['wall_s']:.2f} "
             f"| {r['steps']} | {r['us_per_rollout_step']:.3f} |"
         )
-    lines += ["", f"Ratio with / without metrics, per rollout-step: {m['ratio']:.2f} (target 1.3)."]
-    if "wall_ratio" in m:
-        lines += [
-            f"With the metrics a rollout also takes {m['steps_ratio']:.2f}x the steps (a step holds at most one "
-            f"saved time, so it is capped at the save interval, docs/sweeps.md): wall time {m['wall_ratio']:.2f}x."
-        ]
-    lines += [""]
+    lines += [
+        "",
+        f"Ratio with / without metrics, per rollout-step: {m['ratio']:.2f} (target 1.3).",
+        f"With the metrics a rollout also takes {m['steps_ratio']:.2f}x the steps (a step holds at most one "
+        f"saved time, so it is capped at the save interval, docs/sweeps.md): wall time {m['wall_ratio']:.2f}x.",
+        "",
+    ]
     g = res["gradient"]
     lines += [
         "## One tuning gradient",
