@@ -1,24 +1,34 @@
-"""Two threads running one jitted program at once on XLA's CPU client: a hang.
+"""One jitted program with a batched linear solve, run on two CPU devices at once: a hang.
 
 Found when `Runner.prepare` drew two cases' first samples in two threads (that hung
 the test suite in CI on 2026-12-21; the draws now run in the calling thread). The
 program here draws 4 of perturb30's arms (`jaxadapt.sweep.samplers.draw_batch`) and
 their true (G, B, T) (`jaxadapt.design.plant_truth`: the linearisation and a
-least-squares solve). Each iteration runs it in two threads; a wait of more than
-30 s counts as a hang.
+least-squares solve, so a batched SVD). Each iteration runs it on two devices at
+once; a wait of more than 30 s counts as a hang.
 
-Seen on the 2-core machine (jax and jaxlib 0.10.2, x86_64, AMD EPYC): a hang within
-the first few iterations, whether the threads wait for their results or only
-dispatch (the main thread waiting), on one device or on two (`--devices 2`), and
-with OPENBLAS_NUM_THREADS=1. Not reproduced (300 iterations each) with only
-`jnp.linalg.lstsq`, `svd`, `solve`, `qr` or `eigh` of batches of 24 x 24 matrices,
-nor with the sampling alone, nor with the truth of arms scaled without sampling.
-JAX documents its dispatch as thread-safe, so this looks like a bug of jaxlib's CPU
-runtime (not reported upstream from here). `jaxadapt tune` also dispatches from a
-thread per device (`jaxadapt.tune.train.loss_and_grad`): 60 gradients on 2 devices
-ran through.
+Seen on the 2-core machine (jax and jaxlib 0.10.2, x86_64, AMD EPYC): a hang at the
+second or third iteration, whether a thread per device dispatches or the main thread
+dispatches to both devices without waiting in between (`--dispatch main`), and with
+OPENBLAS_NUM_THREADS=1. Threads are not the cause; running two programs at once is.
 
-    python benchmarks/repro_thread_deadlock.py [--devices 2] [--iterations 50]
+The cause (gdb, 2026-12-22): both threads of XLA's intra-op pool ("tf_XLAEigen",
+one per core) wait in `jax::ParallelBatchMap` (an `absl::BlockingCounter`) inside
+`lapack_dgesdd_ffi`. jaxlib's CPU LAPACK kernels split a batch of matrices into
+chunks, schedule them on that same pool and wait for them on the calling pool
+thread (`jaxlib/cpu/lapack_kernels.cc`); with every pool thread such a waiter, no
+chunk can run. A single matrix, or a batch of under 2e5 flops
+(`GetLapackBatchChunkSize`), is solved in place and cannot hang. That is why a
+batched solve alone (one execution at a time) never hung here. A bug of jaxlib's
+CPU runtime (not reported upstream from here).
+
+The rule in jaxadapt: a program that runs on several devices at once holds no
+batched LAPACK call. The sweep's engine and `--engine diffrax` programs and the
+tuning blocks' forward and reverse passes do not (tests/test_sweep.py and
+tests/test_tune.py lower them and check, `helpers.batched_lapack_calls`); the
+draws, which do, run alone in the calling thread.
+
+    python benchmarks/repro_thread_deadlock.py [--devices 2] [--iterations 50] [--dispatch main]
 """
 
 import argparse
@@ -31,6 +41,9 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--devices", type=int, default=1, help="1: both threads on device 0; 2: one device each")
     p.add_argument("--iterations", type=int, default=50)
+    p.add_argument(
+        "--dispatch", choices=("threads", "main"), default="threads", help="a thread per device, or the main thread"
+    )
     a = p.parse_args()
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={a.devices}"
     import jax
@@ -56,10 +69,15 @@ def main() -> int:
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
         for i in range(a.iterations):
             indices = [np.arange(4) + 4 * (2 * i + k) for k in range(2)]
-            runs = [
-                pool.submit(lambda k=k: jax.device_get(truth(jax.device_put(indices[k], devices[k % len(devices)]))))
-                for k in range(2)
-            ]
+
+            def one(k):
+                return truth(jax.device_put(indices[k], devices[k % len(devices)]))
+
+            if a.dispatch == "main":  # both dispatched here, then waited for
+                outs = [one(k) for k in range(2)]
+                runs = [pool.submit(jax.device_get, out) for out in outs]
+            else:
+                runs = [pool.submit(lambda k=k: jax.device_get(one(k))) for k in range(2)]
             try:
                 [r.result(timeout=30) for r in runs]
             except concurrent.futures.TimeoutError:

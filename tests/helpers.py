@@ -1,5 +1,7 @@
 """Shared test helpers: small closed loops and random states."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -137,3 +139,22 @@ def reduced_against_full(A_m, t1: float):
         ys = tight_solve(lambda t, F: bank.derivative(F, s(t)), bank.init(3), t1, 9, max_steps=100_000)
         out.append(jax.vmap(bank.matrices)(ys))
     return out
+
+
+def batched_lapack_calls(lowered) -> list[str]:
+    """The LAPACK calls of a lowered program that take a batch of matrices.
+
+    jaxlib's CPU LAPACK kernels split a batch over XLA's intra-op thread pool and wait
+    for the parts on the calling pool thread: a program with such a call, run on
+    several devices at once, can leave every pool thread waiting and hang
+    (benchmarks/repro_thread_deadlock.py). A single matrix is solved in place."""
+    calls = []
+    for line in lowered.as_text().splitlines():
+        if "custom_call @lapack_" not in line:
+            continue
+        operands = line.rsplit(" : (", 1)[1].split(") -> ")[0]
+        for dims in re.findall(r"tensor<([0-9x]+)x[a-z]+[0-9]*>", operands):
+            shape = [int(d) for d in dims.split("x")]
+            if len(shape) > 2 and np.prod(shape[:-2]) > 1:
+                calls.append(line.split("custom_call @")[1].split("(")[0] + f" {shape}")
+    return calls

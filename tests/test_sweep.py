@@ -15,8 +15,10 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from helpers import batched_lapack_calls
 
 from jaxadapt import TwoLinkArm, plant_truth
+from jaxadapt.cache import cacheable_checks
 from jaxadapt.cli import main as cli_main
 from jaxadapt.errors import SweepFileError
 from jaxadapt.run import run
@@ -33,6 +35,7 @@ from jaxadapt.sweep import (
     sample_scenario_toml,
     wilson,
 )
+from jaxadapt.sweep.runner import _program
 
 REPO = Path(__file__).resolve().parents[1]
 FIG5 = REPO / "jaxadapt" / "scenarios" / "fig5.toml"
@@ -145,6 +148,22 @@ def test_chunks_join_into_calls_of_one_unit_up_to_capacity():
     ]
     sizes = [sum(stop - start for *_, start, stop in g) for g in _groups(todo[:5], capacity=45)]
     assert sizes == [20, 30]  # two calls (not 40 and 10), cut at a boundary nearest 25
+
+
+def test_programs_run_on_all_devices_at_once_take_no_batch_of_matrices(tmp_path):
+    """The engine and diffrax programs run on every device at once, so they must hold
+    no batched LAPACK call (`helpers.batched_lapack_calls`: one can hang XLA's CPU
+    client). The draws take batches of matrices (each arm's truth), and run alone."""
+    spec = load_spec(write_sweep(tmp_path, chunk=9))
+    runner, case = Runner(spec), spec.cases[0]
+    assert batched_lapack_calls(runner.engine_lowered(case, "adaptive")) == []
+    assert batched_lapack_calls(jax.jit(runner._sampler(case)).lower(np.zeros(spec.lanes, np.asarray(0).dtype)))
+    drawn = runner.draw(case, np.arange(runner.block))
+    design, ts = runner._replicated[case.name, "adaptive"]
+    program = _program(case.scenario.integrator, runner.mesh)
+    with cacheable_checks():
+        lowered = program.lower(*runner._place((drawn.plant, drawn.initial, drawn.truth)), design, ts)
+    assert batched_lapack_calls(lowered) == []
 
 
 def test_resume_after_crash_gives_identical_table(reference, tmp_path, monkeypatch):

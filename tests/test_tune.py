@@ -16,13 +16,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import batched_lapack_calls
+from jax.dtypes import float0
 
 from jaxadapt.design import certificate_margin, matching_gain, place_observer_poles, spr_pair
 from jaxadapt.errors import TuneFileError
 from jaxadapt.scenario import load
 from jaxadapt.tune import cli
 from jaxadapt.tune.config import from_dict, load_problem
-from jaxadapt.tune.objective import make_batch
+from jaxadapt.tune.objective import make_batch, split_blocks
 from jaxadapt.tune.params import LEAVES, inverse_positive
 from jaxadapt.tune.train import (
     CHECKPOINT,
@@ -194,6 +196,24 @@ def test_certificate_margin_matches_its_literal_form(problem):
 @pytest.fixture(scope="module")
 def batch(problem):
     return make_batch(problem.sampler, problem.base, 5, jnp.arange(3))
+
+
+def test_block_programs_take_no_batch_of_matrices(problem, batch):
+    """A block's forward and reverse passes run on every device at once
+    (`loss_and_grad`), so they must hold no batched LAPACK call
+    (`helpers.batched_lapack_calls`: one can hang XLA's CPU client). The design's
+    solves, shared by the block, take one matrix each."""
+    params, static = eqx.partition(problem.tunable, problem.spec)
+    ts = tuple(problem.ts.tolist())
+
+    def both(p, b):
+        out, pullback = jax.vjp(lambda p_: _block_parts(p_, static, b, ts, problem.integrator, problem.objective), p)
+        ct = jax.tree_util.tree_map(
+            lambda x: jnp.ones_like(x) if jnp.issubdtype(x.dtype, jnp.floating) else np.zeros(x.shape, float0), out
+        )
+        return pullback(ct)
+
+    assert batched_lapack_calls(jax.jit(both).lower(params, split_blocks(batch)[0])) == []
 
 
 @pytest.fixture(scope="module")

@@ -272,31 +272,34 @@ class Runner:
         program, key, values = self._engines[case.name]
         return program, key, values[controller]
 
+    def engine_lowered(self, case: Case, controller: str) -> jax.stages.Lowered:
+        """The engine program of a case and controller lowered for a call (every
+        device's queue), or loaded (`jaxadapt.cache.lowered_program`)."""
+        program, key, values = self.engine_program(case, controller)
+        d, q = len(self.devices), self.device_block
+        batch, rep = NamedSharding(self.mesh, PartitionSpec(AXIS)), NamedSharding(self.mesh, PartitionSpec())
+        one = jax.eval_shape(self._sampler(case), np.zeros(self.spec.lanes, np.asarray(0).dtype))  # shapes only
+        shapes = jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct((d * q, *x.shape[1:]), x.dtype, sharding=batch),
+            (one.plant, one.initial, one.truth),
+        )
+        values = tuple(jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=rep) for v in map(jnp.asarray, values))
+        return lowered_program(program, (*shapes, jax.ShapeDtypeStruct((d,), np.int32, sharding=batch), values), key)
+
     def prepare(self, units) -> None:
         """Compile the engine programs of `units` ((case, controller) pairs) before the
-        first chunk: each is lowered (or loaded, `jaxadapt.cache.lowered_program`) while
-        the one before compiles, and the compiles run side by side, so that on a cold
-        cache they share the machine's cores."""
-        d, q = len(self.devices), self.device_block
-        sharding = NamedSharding(self.mesh, PartitionSpec(AXIS))
+        first chunk: each is lowered (or loaded, `engine_lowered`) while the one before
+        compiles, and the compiles run side by side, so that on a cold cache they share
+        the machine's cores. The samplers compile and run meanwhile, in this thread."""
         futures = {}
         with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(len(units), os.cpu_count() or 1))) as pool:
             for case, controller in units:
-                program, key, values = self.engine_program(case, controller)
-                if program in self._compiled or program in futures:
-                    continue
-                # shapes only: the samplers compile below, beside the engine programs
-                one = jax.eval_shape(self._sampler(case), np.zeros(self.spec.lanes, np.asarray(0).dtype))
-                args = jax.tree_util.tree_map(
-                    lambda x: jax.ShapeDtypeStruct((d * q, *x.shape[1:]), x.dtype, sharding=sharding),
-                    (one.plant, one.initial, one.truth),
-                )
-                rep = NamedSharding(self.mesh, PartitionSpec())
-                values = tuple(jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=rep) for v in map(jnp.asarray, values))
-                args = (*args, jax.ShapeDtypeStruct((d,), np.int32, sharding=sharding), values)
-                futures[program] = pool.submit(lowered_program(program, args, key).compile)
-            # the draws run here, one at a time: the sampler run in two threads at once
-            # hangs XLA's CPU client (benchmarks/repro_thread_deadlock.py)
+                program = self.engine_program(case, controller)[0]
+                if program not in self._compiled and program not in futures:
+                    futures[program] = pool.submit(self.engine_lowered(case, controller).compile)
+            # the draws run here, one at a time, never beside another program: they solve
+            # batches of matrices, and two such programs at once can hang XLA's CPU
+            # client (benchmarks/repro_thread_deadlock.py)
             for case in {case.name: case for case, _ in units}.values():
                 self.draw(case, [0])
         self._compiled.update({program: f.result() for program, f in futures.items()})
