@@ -206,8 +206,9 @@ def test_block_programs_take_no_batch_of_matrices(problem, batch):
     params, static = eqx.partition(problem.tunable, problem.spec)
     ts = tuple(problem.ts.tolist())
 
-    def both(p, b):
-        out, pullback = jax.vjp(lambda p_: _block_parts(p_, static, b, ts, problem.integrator, problem.objective), p)
+    def both(p, b):  # as loss_and_grad: the vjp of the block in the parameters and the block
+        fn = lambda p_, b_: _block_parts(p_, static, b_, ts, problem.integrator, problem.objective)  # noqa: E731
+        out, pullback = jax.vjp(fn, p, b)
         ct = jax.tree_util.tree_map(
             lambda x: jnp.ones_like(x) if jnp.issubdtype(x.dtype, jnp.floating) else np.zeros(x.shape, float0), out
         )
