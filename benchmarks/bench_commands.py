@@ -16,7 +16,8 @@ paths, in one run (issue 8).
    steps and wall time each takes.
 3. One tuning gradient of `sweeps/tune.toml`'s loss for 1024 rollouts of 10 s against
    the forward loss of the same rollouts, with compile times and peak memory.
-4. `jaxadapt tune` wall time per iteration with batches of 512 (from history.csv).
+4. `jaxadapt tune` wall time per iteration with batches of 512 (from history.csv), beside
+   the command before issue 8 (commit `BEFORE`, from `git archive`) at its batches of 64.
 
 Writes benchmarks/results/commands.{json,md}. Start-up is benchmarks/startup.py.
 """
@@ -270,7 +271,59 @@ def bench_tune(quick: bool, work: Path) -> dict:
         "rows": rows,
         "same_losses": rows[0]["loss"] == rows[-1]["loss"],
         "speedup": rows[0]["steady_s"] / rows[-1]["steady_s"],
+        "before": bench_tune_before(work),
     }
+
+
+#: the last commit before issue 8's engine: `jaxadapt tune` as the issue found it
+BEFORE = "06818c7"
+
+
+def bench_tune_before(work: Path) -> dict | None:
+    """`jaxadapt tune` of commit BEFORE on its own sweeps/tune.toml (batches of 64,
+    tsit5 with diffrax's reverse mode, one device), 3 iterations: the issue's "what 64
+    take today", measured in the same run. None outside a git checkout."""
+    import csv
+    import io
+    import tarfile
+
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", BEFORE], capture_output=True)
+    if archive.returncode != 0:
+        print(f"tune before {BEFORE}: skipped (no git history: {archive.stderr.decode()[-200:]})", flush=True)
+        return None
+    root = work / f"before-{BEFORE}"
+    with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
+        tar.extractall(root, filter="data")
+    src = root / "sweeps" / "tune.toml"
+    raw = tomllib.loads(src.read_text())
+    raw["problem"]["base"] = str((src.parent / raw["problem"]["base"]).resolve())
+    raw["optimizer"]["iterations"] = 3
+    raw["validate"]["size"] = 8  # after the training: its iterations are what is timed
+    path = write_toml(raw, work / "tune-before.toml")
+    cache = str(work / "cache-before")
+    env = {"PYTHONPATH": str(root), "JAXADAPT_CACHE_DIR": cache, "JAX_COMPILATION_CACHE_DIR": cache}
+    probe = subprocess.run(
+        [sys.executable, "-c", "import jaxadapt; print(jaxadapt.__file__)"],
+        env={**os.environ, **env},
+        capture_output=True,
+        text=True,
+    )
+    if not probe.stdout.strip().startswith(str(root)):  # the old package, not the installed one
+        raise RuntimeError(f"tune before {BEFORE}: imported {probe.stdout.strip()!r}, not the archived copy")
+    folder = work / "tune-out-before"
+    r = run_command(["tune", str(path), "--out", str(folder)], env)
+    hist = list(csv.DictReader(io.StringIO((folder / "history.csv").read_text())))
+    secs = [float(h["seconds"]) for h in hist]
+    out = {
+        "commit": BEFORE,
+        "batch": raw["batch"]["size"],
+        "integrator": f"{raw['integrator']['solver']} rtol {raw['integrator']['rtol']:g}",
+        "seconds_per_iteration": secs,
+        "steady_s": min(secs[1:]),
+        "command_wall_s": r["wall_s"],
+    }
+    print(f"tune before {BEFORE} (batch {out['batch']}): steady {out['steady_s']:.1f} s per iteration", flush=True)
+    return out
 
 
 def markdown(res: dict) -> str:
@@ -357,6 +410,18 @@ def markdown(res: dict) -> str:
             f"{'bitwise the same' if t['same_losses'] else 'NOT the same'} on 1 and on all devices.",
             "",
         ]
+        b = t.get("before")
+        if b:
+            now = t["rows"][-1]["steady_s"]
+            lines += [
+                f"The command before issue 8 (commit {b['commit']}, its own sweeps/tune.toml: batches of "
+                f"{b['batch']}, {b['integrator']} with diffrax's reverse mode, one device), 3 iterations in "
+                f"the same run: {', '.join(f'{x:.1f}' for x in b['seconds_per_iteration'])} s per iteration, "
+                f"steady {b['steady_s']:.1f} s. Target: batches of {t['batch']} in no more time per iteration "
+                f"than {b['batch']} took then: {now:.1f} s against {b['steady_s']:.1f} s, "
+                f"{'met' if now <= b['steady_s'] else 'not met'} ({now / b['steady_s']:.2f}x).",
+                "",
+            ]
     return "\n".join(lines)
 
 
