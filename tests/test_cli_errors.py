@@ -188,6 +188,23 @@ def test_bad_input(case, extra, command, code, words, tmp_path, monkeypatch, cap
     assert _snapshot(tmp_path) == before  # nothing written, no temporary file left
 
 
+def test_tune_in_float32_says_it_needs_float64(tmp_path, monkeypatch, capsys):
+    """`jaxadapt --float32 tune` cannot meet the tuning's 1e-8 check of the base design:
+    the one-line error says why, not only that the poles miss G0."""
+    import jax
+
+    _setup(tmp_path, {})
+    monkeypatch.chdir(tmp_path)
+    try:
+        assert cli.main("--float32 tune tune.toml --out t".split()) == 2
+    finally:
+        jax.config.update("jax_enable_x64", True)
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxadapt: error: [tunable] observer_poles"), lines
+    assert "float64" in lines[0] and "--float32" in lines[0]
+    assert not (tmp_path / "t").exists()
+
+
 def test_read_only_file_system(tmp_path, monkeypatch, capsys):
     """A real read-only mount (where this test may mount one: as root on Linux)."""
     ro = tmp_path / "ro"

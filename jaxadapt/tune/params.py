@@ -271,7 +271,10 @@ def tunable_from_scenario(
     checks = (("observer_poles", obs, "G0", new.G0, d.G0), ("reference_poles", ref, "A_m", new.A_m, d.A_m))
     for key, poles, name, a, b in checks:
         if not np.allclose(np.asarray(a), np.asarray(b), rtol=1e-8, atol=1e-8 * (1 + np.max(np.abs(np.asarray(b))))):
-            raise ValueError(f"{key}: {poles.tolist()} do not reproduce the base scenario's {name}")
+            why = ""
+            if np.asarray(a).dtype == np.float32:  # the check is to 1e-8: never met in float32
+                why = " to 1e-8 in float32: tuning runs in float64 (jax_enable_x64; leave out --float32)"
+            raise ValueError(f"{key}: {poles.tolist()} do not reproduce the base scenario's {name}{why}")
     return tunable
 
 
