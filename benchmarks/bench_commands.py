@@ -23,12 +23,15 @@ Writes benchmarks/results/commands.{json,md}. Start-up is benchmarks/startup.py.
 """
 
 import argparse
+import csv
+import io
 import json
 import os
 import resource
 import shutil
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 import tomllib
@@ -234,18 +237,34 @@ def bench_gradient(quick: bool) -> dict:
     return out
 
 
-def bench_tune(quick: bool, work: Path) -> dict:
-    src = REPO / "sweeps" / "tune.toml"
+def tune_copy(src: Path, path: Path, changes: dict) -> tuple[Path, dict]:
+    """The tune file `src` with its base path made absolute and `changes`
+    ({section: {key: value}}) applied, written to `path`; (path, its contents)."""
     raw = tomllib.loads(src.read_text())
     raw["problem"]["base"] = str((src.parent / raw["problem"]["base"]).resolve())
-    raw["optimizer"]["iterations"] = 3
-    raw["batch"]["size"] = 128 if quick else 512
-    raw["validate"]["size"] = 64
-    raw["validate"]["chunk"] = 64
-    raw["validate"]["switches"] = ["continuous"]
-    path = write_toml(raw, work / "tune.toml")
-    import csv
+    for section, values in changes.items():
+        raw[section].update(values)
+    return write_toml(raw, path), raw
 
+
+def tune_seconds(folder: Path) -> tuple[list[dict], list[float], float]:
+    """A `jaxadapt tune` run's history.csv rows, its seconds per iteration, and the
+    steady time per iteration (the fastest after the first, which compiles)."""
+    hist = list(csv.DictReader(io.StringIO((folder / "history.csv").read_text())))
+    secs = [float(h["seconds"]) for h in hist]
+    return hist, secs, min(secs[1:]) if len(secs) > 1 else secs[0]
+
+
+def bench_tune(quick: bool, work: Path) -> dict:
+    path, raw = tune_copy(
+        REPO / "sweeps" / "tune.toml",
+        work / "tune.toml",
+        {
+            "optimizer": {"iterations": 3},
+            "batch": {"size": 128 if quick else 512},
+            "validate": {"size": 64, "chunk": 64, "switches": ["continuous"]},
+        },
+    )
     rows = []
     for devices in (1, os.cpu_count() or 1):  # the batch's blocks on one core, then on all
         folder = work / f"tune-out-{devices}"
@@ -253,13 +272,12 @@ def bench_tune(quick: bool, work: Path) -> dict:
             ["tune", str(path), "--out", str(folder), "--devices", str(devices)],
             {"JAXADAPT_CACHE_DIR": str(work / "cache-tune")},
         )
-        hist = list(csv.DictReader(open(folder / "history.csv")))
-        secs = [float(h["seconds"]) for h in hist]
+        hist, secs, steady = tune_seconds(folder)
         rows.append(
             {
                 "devices": devices,
                 "seconds_per_iteration": secs,
-                "steady_s": min(secs[1:]) if len(secs) > 1 else secs[0],
+                "steady_s": steady,
                 "command_wall_s": r["wall_s"],
                 "loss": [float(h["loss"]) for h in hist],
             }
@@ -283,10 +301,6 @@ def bench_tune_before(work: Path) -> dict | None:
     """`jaxadapt tune` of commit BEFORE on its own sweeps/tune.toml (batches of 64,
     tsit5 with diffrax's reverse mode, one device), 3 iterations: the issue's "what 64
     take today", measured in the same run. None outside a git checkout."""
-    import csv
-    import io
-    import tarfile
-
     archive = subprocess.run(["git", "-C", str(REPO), "archive", BEFORE], capture_output=True)
     if archive.returncode != 0:
         print(f"tune before {BEFORE}: skipped (no git history: {archive.stderr.decode()[-200:]})", flush=True)
@@ -294,12 +308,9 @@ def bench_tune_before(work: Path) -> dict | None:
     root = work / f"before-{BEFORE}"
     with tarfile.open(fileobj=io.BytesIO(archive.stdout)) as tar:
         tar.extractall(root, filter="data")
-    src = root / "sweeps" / "tune.toml"
-    raw = tomllib.loads(src.read_text())
-    raw["problem"]["base"] = str((src.parent / raw["problem"]["base"]).resolve())
-    raw["optimizer"]["iterations"] = 3
-    raw["validate"]["size"] = 8  # after the training: its iterations are what is timed
-    path = write_toml(raw, work / "tune-before.toml")
+    # the validation comes after the training: its iterations are what is timed
+    changes = {"optimizer": {"iterations": 3}, "validate": {"size": 8}}
+    path, raw = tune_copy(root / "sweeps" / "tune.toml", work / "tune-before.toml", changes)
     cache = str(work / "cache-before")
     env = {"PYTHONPATH": str(root), "JAXADAPT_CACHE_DIR": cache, "JAX_COMPILATION_CACHE_DIR": cache}
     probe = subprocess.run(
@@ -312,14 +323,13 @@ def bench_tune_before(work: Path) -> dict | None:
         raise RuntimeError(f"tune before {BEFORE}: imported {probe.stdout.strip()!r}, not the archived copy")
     folder = work / "tune-out-before"
     r = run_command(["tune", str(path), "--out", str(folder)], env)
-    hist = list(csv.DictReader(io.StringIO((folder / "history.csv").read_text())))
-    secs = [float(h["seconds"]) for h in hist]
+    _, secs, steady = tune_seconds(folder)
     out = {
         "commit": BEFORE,
         "batch": raw["batch"]["size"],
         "integrator": f"{raw['integrator']['solver']} rtol {raw['integrator']['rtol']:g}",
         "seconds_per_iteration": secs,
-        "steady_s": min(secs[1:]),
+        "steady_s": steady,
         "command_wall_s": r["wall_s"],
     }
     print(f"tune before {BEFORE} (batch {out['batch']}): steady {out['steady_s']:.1f} s per iteration", flush=True)
