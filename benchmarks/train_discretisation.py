@@ -9,9 +9,12 @@ computed with the file's training integrator, RK4 at a half and a quarter of its
 step, Tsit5 at rtol 1e-6 (the training solve before issue 8) and a reference,
 Tsit5 at rtol 1e-10, atol 1e-12. Per solve: the loss and its error, the rollouts
 that fall where the reference does not (spurious) and the reverse (missed), the
-cost error of the rollouts that neither stops, and the steps taken.
+cost error of the rollouts that neither stops, and the steps taken. With
+`--gradients`, also the training gradient at the defaults (`loss_and_grad`) with RK4
+at the step, a half and a quarter of it: their norms and cosines (adaptive steps
+have no reverse mode here, so the finest RK4 is the reference).
 
-    python benchmarks/train_discretisation.py [--tune sweeps/tune.toml] [--run DIR ...] [--batches 0 1]
+    python benchmarks/train_discretisation.py [--tune sweeps/tune.toml] [--run DIR ...] [--batches 0 1] [--gradients]
 
 writes benchmarks/results/train_discretisation.{json,md}.
 """
@@ -41,7 +44,7 @@ from bench_throughput import cpu_model  # noqa: E402
 from jaxadapt.simulate import Integrator  # noqa: E402
 from jaxadapt.tune.config import load_problem  # noqa: E402
 from jaxadapt.tune.objective import batch_loss, make_batch  # noqa: E402
-from jaxadapt.tune.train import CHECKPOINT, _read_checkpoint  # noqa: E402
+from jaxadapt.tune.train import CHECKPOINT, _read_checkpoint, loss_and_grad  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -89,11 +92,30 @@ def compare(parts, ref) -> dict:
     }
 
 
+def gradients(problem, params, static, batch, ts, b) -> dict:
+    """The training gradient at the training step, a half and a quarter of it."""
+    dt = problem.integrator.dt
+    steps = [dt, dt / 2, dt / 4]
+    vs = []
+    for h in steps:
+        integ = dataclasses.replace(problem.integrator, dt=h)
+        _, _, g = loss_and_grad(params, static, batch, ts, integ, problem.objective)
+        vs.append(np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(g)]))
+    cos = lambda i, j: float(vs[i] @ vs[j] / np.linalg.norm(vs[i]) / np.linalg.norm(vs[j]))  # noqa: E731
+    return {
+        "batch": b,
+        "dt": steps,
+        "norm": [float(np.linalg.norm(v)) for v in vs],
+        "cosine": {"0-2": cos(0, 2), "1-2": cos(1, 2), "0-1": cos(0, 1)},
+    }
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tune", default="sweeps/tune.toml")
     ap.add_argument("--run", type=Path, action="append", default=[], help="a `jaxadapt tune` output folder")
     ap.add_argument("--batches", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--gradients", action="store_true", help="also the gradient at the defaults, per step size")
     args = ap.parse_args()
     problem = load_problem(args.tune)
     params, static = eqx.partition(problem.tunable, problem.spec)
@@ -104,7 +126,7 @@ def main():
     ts = tuple(problem.ts.tolist())
     integrators = solves(problem.integrator)
     loss_fn = eqx.filter_jit(batch_loss)
-    rows = []
+    rows, grads = [], []
     for b in args.batches:
         batch = make_batch(
             problem.sampler_at(b), problem.base, problem.config["batch"]["seed"], jnp.asarray(problem.batch_indices(b))
@@ -123,6 +145,9 @@ def main():
                 row.update(compare(parts, ref), seconds=seconds)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
+        if args.gradients:
+            grads.append(gradients(problem, params, static, batch, ts, b))
+            print(json.dumps(grads[-1]), flush=True)
     meta = {
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "machine": f"{cpu_model()}, {os.cpu_count()} cores",
@@ -133,7 +158,9 @@ def main():
         "note": "seconds include compilation for the first batch of each solve",
     }
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "train_discretisation.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1) + "\n")
+    (RESULTS / "train_discretisation.json").write_text(
+        json.dumps({"meta": meta, "rows": rows, "gradients": grads}, indent=1) + "\n"
+    )
     lines = [
         "# How faithful the training solve is (benchmarks/train_discretisation.py)",
         "",
@@ -152,6 +179,22 @@ def main():
             f"| {100 * r['fallen']:.1f} % | {r['spurious_falls']} | {r['missed_falls']} "
             f"| {r['cost_error_median']:.1e} / {r['cost_error_max']:.1e} | {r['steps_median']:.0f} / {r['steps_max']} |"
         )
+    if grads:
+        h = [f"h = {dt:g}" for dt in grads[0]["dt"]]
+        lines += [
+            "",
+            f"The training gradient at the defaults ({problem.integrator.solver}, checkpointed reverse mode): "
+            "norms, and cosines with the finest step's gradient and between the two coarser.",
+            "",
+            f"| batch | norm, {', '.join(h)} | cos({h[0]}, {h[2]}) | cos({h[1]}, {h[2]}) | cos({h[0]}, {h[1]}) |",
+            "|---|---|---|---|---|",
+        ]
+        for g in grads:
+            c = g["cosine"]
+            lines.append(
+                f"| {g['batch']} | {', '.join(f'{x:.3f}' for x in g['norm'])} | {c['0-2']:.3f} | {c['1-2']:.3f} "
+                f"| {c['0-1']:.3f} |"
+            )
     (RESULTS / "train_discretisation.md").write_text("\n".join(lines) + "\n")
 
 
