@@ -66,11 +66,17 @@ def solves(training: Integrator) -> dict[str, Integrator]:
 def trained_params(problem, run: Path):
     """The trained leaves of a `jaxadapt tune` output folder's checkpoint."""
     params, _ = eqx.partition(problem.tunable, problem.spec)
-    data = _read_checkpoint(run / CHECKPOINT)
+    try:
+        data = _read_checkpoint(run / CHECKPOINT)
+    except Exception as e:  # missing, truncated, damaged
+        raise SystemExit(f"{run}: no readable {CHECKPOINT} ({e})") from None
     if str(data["fingerprint"]) != problem.fingerprint:  # e.g. the file's comments edited since
         print(f"{run}: trained on another version of {problem.path.name}; its leaves are read by shape")
     leaves = jax.tree_util.tree_leaves(params)
-    values = [jnp.asarray(data[f"leaf_{i}"], jnp.result_type(x)) for i, x in enumerate(leaves)]
+    try:
+        values = [jnp.asarray(data[f"leaf_{i}"], jnp.result_type(x)) for i, x in enumerate(leaves)]
+    except KeyError:
+        values = []
     if [v.shape for v in values] != [jnp.shape(x) for x in leaves]:
         raise SystemExit(f"{run}: its checkpoint trains other leaves than {problem.path.name}")
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(params), values), int(data["iteration"])
