@@ -16,7 +16,7 @@ have no reverse mode here, so the finest RK4 is the reference).
 
     python benchmarks/train_discretisation.py [--tune sweeps/tune.toml] [--run DIR ...] [--batches 0 1] [--gradients]
 
-writes benchmarks/results/train_discretisation.{json,md}.
+writes benchmarks/results/train_discretisation.{json,md} (`--out PATH`: PATH.json and PATH.md).
 """
 
 import argparse
@@ -122,6 +122,7 @@ def main():
     ap.add_argument("--run", type=Path, action="append", default=[], help="a `jaxadapt tune` output folder")
     ap.add_argument("--batches", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--gradients", action="store_true", help="also the gradient at the defaults, per step size")
+    ap.add_argument("--out", type=Path, default=RESULTS / "train_discretisation", help="writes OUT.json and OUT.md")
     args = ap.parse_args()
     problem = load_problem(args.tune)
     params, static = eqx.partition(problem.tunable, problem.spec)
@@ -163,8 +164,8 @@ def main():
         "t1": float(ts[-1]),
         "note": "seconds include compilation for the first batch of each solve",
     }
-    RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "train_discretisation.json").write_text(
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".json").write_text(
         json.dumps({"meta": meta, "rows": rows, "gradients": grads}, indent=1) + "\n"
     )
     lines = [
@@ -201,7 +202,7 @@ def main():
                 f"| {g['batch']} | {', '.join(f'{x:.3f}' for x in g['norm'])} | {c['0-2']:.3f} | {c['1-2']:.3f} "
                 f"| {c['0-1']:.3f} |"
             )
-    (RESULTS / "train_discretisation.md").write_text("\n".join(lines) + "\n")
+    args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
