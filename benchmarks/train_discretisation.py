@@ -41,10 +41,11 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_throughput import cpu_model  # noqa: E402
 
+from jaxadapt.errors import CheckpointError  # noqa: E402
 from jaxadapt.simulate import Integrator  # noqa: E402
 from jaxadapt.tune.config import load_problem  # noqa: E402
 from jaxadapt.tune.objective import batch_loss, make_batch  # noqa: E402
-from jaxadapt.tune.train import CHECKPOINT, _read_checkpoint, loss_and_grad  # noqa: E402
+from jaxadapt.tune.train import CHECKPOINT, _load_checkpoint, _read_checkpoint, loss_and_grad, optimizer_for  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -64,7 +65,9 @@ def solves(training: Integrator) -> dict[str, Integrator]:
 
 
 def trained_params(problem, run: Path):
-    """The trained leaves of a `jaxadapt tune` output folder's checkpoint."""
+    """The trained leaves of a `jaxadapt tune` output folder's checkpoint, read as
+    `--resume` reads them; a checkpoint of an older text of the same file is accepted
+    when its leaves have this problem's shapes."""
     params, _ = eqx.partition(problem.tunable, problem.spec)
     try:
         data = _read_checkpoint(run / CHECKPOINT)
@@ -72,14 +75,16 @@ def trained_params(problem, run: Path):
         raise SystemExit(f"{run}: no readable {CHECKPOINT} ({e})") from None
     if str(data["fingerprint"]) != problem.fingerprint:  # e.g. the file's comments edited since
         print(f"{run}: trained on another version of {problem.path.name}; its leaves are read by shape")
-    leaves = jax.tree_util.tree_leaves(params)
+        data["fingerprint"] = np.array(problem.fingerprint)
+    opt_state = optimizer_for(problem)[0].init(params)
     try:
-        values = [jnp.asarray(data[f"leaf_{i}"], jnp.result_type(x)) for i, x in enumerate(leaves)]
-    except KeyError:
-        values = []
-    if [v.shape for v in values] != [jnp.shape(x) for x in leaves]:
+        iteration, trained, _, _ = _load_checkpoint(run / CHECKPOINT, data, problem, params, opt_state)
+    except CheckpointError as e:
+        raise SystemExit(str(e)) from None
+    shapes = lambda tree: [jnp.shape(x) for x in jax.tree_util.tree_leaves(tree)]  # noqa: E731
+    if shapes(trained) != shapes(params):
         raise SystemExit(f"{run}: its checkpoint trains other leaves than {problem.path.name}")
-    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(params), values), int(data["iteration"])
+    return trained, iteration
 
 
 def compare(parts, ref) -> dict:
