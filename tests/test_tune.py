@@ -217,6 +217,23 @@ def test_block_programs_take_no_batch_of_matrices(problem, batch):
     assert batched_lapack_calls(jax.jit(both).lower(params, split_blocks(batch)[0])) == []
 
 
+def test_validation_chunks_take_no_batch_of_matrices(problem, monkeypatch):
+    """The validation's chunks run on every device at once as well
+    (`validate.rollouts`): the same rule for their program (lowered, not run)."""
+    from jaxadapt.tune import validate
+
+    real, lowered = validate._chunk, []
+
+    def spy(*args):
+        lowered.append(real.lower(*args))
+        raise _Killed
+
+    monkeypatch.setattr(validate, "_chunk", spy)
+    with pytest.raises(_Killed):
+        validate.held_out(problem, problem.base, "continuous")
+    assert len(lowered) == 1 and batched_lapack_calls(lowered[0]) == []
+
+
 @pytest.fixture(scope="module")
 def fell(batch):
     """`batch` with its first rollout started far out, so that it falls (stopped early)."""
@@ -271,57 +288,61 @@ def test_gradient_matches_central_differences(problem, batch):
         assert abs(ad - fd) <= 1e-4 * abs(fd), f"{name}: AD {ad:.10g} vs FD {fd:.10g}"
 
 
-_ON_DEVICES = r"""
-import hashlib, sys
-import equinox as eqx, jax, jax.numpy as jnp, numpy as np
-jax.config.update("jax_enable_x64", True)
-from jaxadapt.cache import enable_cache
-from jaxadapt.simulate import Integrator
-from jaxadapt.tune import objective, validate
-from jaxadapt.tune.config import load_problem
-from jaxadapt.tune.train import loss_and_grad
-enable_cache()
-objective.BLOCK = 8  # 4 blocks of 8 rollouts: on 2 devices, 2 each (one shard_map differed here)
-problem = load_problem(sys.argv[1])
-params, static = eqx.partition(problem.tunable, problem.spec)
-batch = objective.make_batch(problem.sampler, problem.base, 5, jnp.arange(32))
-every = jax.devices
-for n in (2, 1):
-    jax.devices = lambda *a, n=n: every(*a)[:n]
-    jax.clear_caches()  # trace again, on the new mesh
-    out = loss_and_grad(params, static, batch, tuple(problem.ts.tolist()), problem.integrator, problem.objective)
-    digest = hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(out)))
-    print(len(out[1].cost.sharding.device_set), digest.hexdigest())
-validate.LANES = 4  # 14 held-out rollouts in chunks of 8, 4 lanes: on 2 devices, a chunk each
-integ = Integrator(solver="tsit5", rtol=1e-6, atol=1e-8)
-for n in (2, 1):
-    jax.devices = lambda *a, n=n: every(*a)[:n]
-    jax.clear_caches()
-    rows = validate.rollouts(problem.base, "continuous", "reduced", problem.sampler, 7, 14, 1.0, 0.05, integ, problem.objective, 8)
-    assert rows["J"].shape == (14,) and np.all(rows["num_steps"] > 0)
-    digest = hashlib.sha256(b"".join(np.asarray(rows[k]).tobytes() for k in sorted(rows)))
-    print(len(jax.devices()), digest.hexdigest())
-"""
+def _device_digests(tune_file) -> tuple[int, str, int, str]:
+    """(devices, digest) of the gradient's outputs (loss, every rollout's parts, the
+    gradient) for 12 rollouts in 4 blocks of 3, and of the validation's rows for 8
+    held-out rollouts in 2 chunks of 4: on 2 devices, 2 blocks and 1 chunk each. Blocks
+    of 3 and chunks of 4 are this module's other programs (the `batch` fixture, the
+    CLI's validation), so on one device nothing compiles again."""
+    import hashlib
+
+    from jaxadapt.tune import objective
+    from jaxadapt.tune.validate import held_out
+
+    def digest(tree):
+        return hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(tree))).hexdigest()
+
+    problem = load_problem(tune_file)
+    params, static = eqx.partition(problem.tunable, problem.spec)
+    block, objective.BLOCK = objective.BLOCK, 3
+    try:
+        batch = make_batch(problem.sampler, problem.base, 5, jnp.arange(12))
+        out = loss_and_grad(params, static, batch, tuple(problem.ts.tolist()), problem.integrator, problem.objective)
+        used = objective.batch_mesh(12).size
+    finally:
+        objective.BLOCK = block
+    rows = held_out(problem, problem.base, "continuous", size=8)
+    assert rows["J"].shape == (8,) and np.all(rows["num_steps"] > 0)
+    return used, digest(out), min(len(jax.devices()), 2), digest([rows[k] for k in sorted(rows)])
 
 
 def test_gradient_is_the_same_on_one_and_two_devices(tune_file):
     """The batch's blocks are shared by the devices, and the loss, every rollout's
-    parts and the gradient come out bitwise the same on 1 and on 2 devices; so do
-    the validation's rows, whose chunks the devices share too."""
+    parts and the gradient come out bitwise the same on 2 devices (a subprocess) as on
+    this process's one; so do the validation's rows, whose chunks the devices share too."""
     import os
     import subprocess
     import sys
 
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": flags}
+    script = (
+        "import sys, jax; jax.config.update('jax_enable_x64', True); sys.path.insert(0, sys.argv[1]);"
+        "from jaxadapt.cache import enable_cache; enable_cache();"
+        "from test_tune import _device_digests; print(*_device_digests(sys.argv[2]))"
+    )
     run = subprocess.run(
-        [sys.executable, "-c", _ON_DEVICES, str(tune_file)], env=env, capture_output=True, text=True, timeout=600
+        [sys.executable, "-c", script, str(Path(__file__).parent), str(tune_file)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert run.returncode == 0, run.stderr[-3000:]
-    (two, d2), (one, d1), (vtwo, v2), (vone, v1) = [line.split() for line in run.stdout.split("\n") if line.strip()]
-    # the gradient's outputs really lie on 2 devices, then 1; the validation saw 2, then 1
-    assert (two, one, vtwo, vone) == ("2", "1", "2", "1")
-    assert d2 == d1 and v2 == v1
+    two = run.stdout.split()
+    one = _device_digests(tune_file)
+    assert two[0::2] == ["2", "2"] and one[0::2] == (1, 1)  # really 2 devices, then 1
+    assert two[1::2] == list(one[1::2])
 
 
 @pytest.mark.parametrize("barrier_weight", [0.0, 10.0])

@@ -31,7 +31,7 @@ import optax
 from ..errors import CheckpointError
 from ..files import atomic_write, npz_bytes, rotate_write, set_aside
 from .config import Problem
-from .objective import CostParts, batch_mesh, block_parts, loss_of_parts, make_batch, replicated, split_blocks
+from .objective import CostParts, batch_mesh, block_parts, loss_of_parts, make_batch, split_blocks
 from .params import Tunable
 
 CHECKPOINT = "checkpoint.npz"
@@ -70,8 +70,9 @@ def loss_and_grad(params, static, batch, ts, integrator, objective):
     run side by side); the parts, the loss and the sum of the blocks' gradients (in
     block order) are computed on the first device. (One program over all blocks,
     `jax.shard_map` over the devices, gave gradients that differed in the last bits
-    between 1 and 2 devices: docs/tuning.md.) The outputs lie where `replicated`
-    says."""
+    between 1 and 2 devices: docs/tuning.md.) The outputs lie on the first device,
+    as plain single-device arrays: keep the parameters there too, so that the
+    first iteration and every later one, and any caller, run the same programs."""
     n = batch.K_factor.shape[0]
     devices = list(batch_mesh(n).devices.flat)
     blocks = split_blocks(batch)
@@ -102,7 +103,7 @@ def loss_and_grad(params, static, batch, ts, integrator, objective):
     with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
         grads = list(pool.map(reverse, range(len(blocks))))
     grads = _block_sum(jax.device_put(grads, devices[0]))
-    return jax.device_put((loss, parts, grads), replicated(n))
+    return loss, parts, grads
 
 
 @eqx.filter_jit
@@ -307,8 +308,8 @@ def train(problem: Problem, out, *, resume: bool = False, progress: bool = True,
     loaded = _load_latest(out, problem, params, opt_state) if resume else None
     if loaded is not None:
         start, params, opt_state, history = loaded
-    # where the gradient comes out, so that the first iteration compiles the same programs as the rest
-    params, opt_state = jax.device_put((params, opt_state), replicated(problem.config["batch"]["size"]))
+    # where the gradient comes out (plain arrays on the first device): one compiled update for every iteration
+    params, opt_state = jax.device_put((params, opt_state), jax.devices()[0])
     n_iter = problem.config["optimizer"]["iterations"]
     ts = tuple(problem.ts.tolist())  # static: the save grid is the step grid of the engine
     seed = problem.config["batch"]["seed"]

@@ -9,6 +9,7 @@ saved time to the end, without a fall) with a 95 % Wilson interval, mean and
 CVaR of the objective's J, settling-time quantiles and peak torque.
 """
 
+import concurrent.futures
 import dataclasses
 import json
 import math
@@ -18,7 +19,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
 
 from ..assemble import initial_state, make_loop
 from ..engine import Joint, reduce_batch
@@ -31,7 +31,6 @@ from .objective import Objective, aggregate, cost_reducer
 
 #: rollouts integrated at once by the engine in a validation chunk
 LANES = 64
-_AXIS = "rollouts"
 
 
 def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -45,33 +44,24 @@ def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
 
 
 @eqx.filter_jit
-def _rollouts(design, plants, initials, counts, ts: tuple, integrator, objective, lanes: int, mesh: Mesh):
-    """Summaries and costs of one chunk per device on the batch engine (both folded in
-    one pass), `lanes` rollouts at a time; only the first `counts[d]` rollouts of
-    device d's chunk are integrated. Each device's shape is one chunk whatever the
-    device count, so a rollout's numbers do not depend on it."""
-
-    def local(arrays_, plants_, initials_, counts_):
-        design, integrator, objective = eqx.combine(arrays_, static)
-        ts_ = np.asarray(ts)
-        loop = make_loop(plants_, design)
-        state0 = jax.vmap(lambda i: initial_state(loop, i))(initials_)
-        reducer = Joint((summary_reducer(design, ts_), cost_reducer(design, ts_, objective)))
-        s, c = reduce_batch(loop, state0, ts_, integrator, reducer, lanes=lanes, count=counts_[0])
-        return {
-            "status": s.status,
-            "settled": s.settled,
-            "settling_time": s.settling_time,
-            "peak_abs_u": s.peak_abs_u,
-            "num_steps": s.num_steps,
-            "J": c.cost,
-        }
-
-    arrays, static = eqx.partition((design, integrator, objective), eqx.is_array)
-    rows, whole = PartitionSpec(_AXIS), PartitionSpec()
-    return jax.shard_map(local, mesh=mesh, in_specs=(whole, rows, rows, rows), out_specs=rows, check_vma=False)(
-        arrays, plants, initials, counts
-    )
+def _chunk(design, plants, initials, count, ts: tuple, integrator, objective, lanes: int):
+    """Summaries and costs of one chunk on the batch engine (both folded in one pass),
+    `lanes` rollouts at a time; only its first `count` rollouts are integrated. A
+    single-device program of one chunk's shape, whatever the device count, so a
+    rollout's numbers cannot depend on it."""
+    ts_ = np.asarray(ts)
+    loop = make_loop(plants, design)
+    state0 = jax.vmap(lambda i: initial_state(loop, i))(initials)
+    reducer = Joint((summary_reducer(design, ts_), cost_reducer(design, ts_, objective)))
+    s, c = reduce_batch(loop, state0, ts_, integrator, reducer, lanes=lanes, count=count)
+    return {
+        "status": s.status,
+        "settled": s.settled,
+        "settling_time": s.settling_time,
+        "peak_abs_u": s.peak_abs_u,
+        "num_steps": s.num_steps,
+        "J": c.cost,
+    }
 
 
 def rollouts(
@@ -87,22 +77,58 @@ def rollouts(
     objective: Objective,
     chunk: int = 128,
 ) -> dict:
-    """Per-rollout numbers of `size` held-out rollouts of `scenario` (numpy): one
-    chunk per device at a time, on every device (at most one per chunk)."""
+    """Per-rollout numbers of `size` held-out rollouts of `scenario` (numpy), in
+    chunks of `chunk`: each chunk one call of one single-device program (`_chunk`),
+    the chunks dealt to the devices in turn, a thread per device (as the gradient's
+    blocks, `train.loss_and_grad`). So the rows are bitwise the same on any number of
+    devices; one `jax.shard_map` over the devices was not (its J and peak |u|
+    differed in the last bits between 1 and 2 devices)."""
     design = dataclasses.replace(scenario.design, switch=switch, realisation=realisation)
     ts = tuple(save_times(t1, save_dt).tolist())
     lanes = LANES if chunk % LANES == 0 else chunk
-    devices = jax.devices()
-    mesh = Mesh(np.array(devices[: min(len(devices), -(-size // chunk))]), (_AXIS,))
-    k = mesh.size
-    parts = []
-    for start in range(0, size, k * chunk):
-        idx = jnp.arange(start, start + k * chunk)  # full chunks always (one compile); cut below
-        sample = draw_batch(sampler, scenario, seed, idx)
-        counts = np.clip(size - start - chunk * np.arange(k), 0, chunk).astype(np.int32)
-        out = _rollouts(design, sample.plant, sample.initial, counts, ts, integrator, objective, lanes, mesh)
-        parts.append(jax.device_get(out))
-    return {key: np.concatenate([p[key] for p in parts])[:size] for key in parts[0]}
+    starts = range(0, size, chunk)
+    devices = jax.devices()[: len(starts)]
+    # drawn here, full chunks always (one shape), the last one cut below
+    samples = [jax.device_get(draw_batch(sampler, scenario, seed, jnp.arange(s, s + chunk))) for s in starts]
+
+    def on_device(d):
+        out = {}
+        for j in range(d, len(starts), len(devices)):
+            count = np.int32(min(chunk, size - starts[j]))
+            args = jax.device_put((design, samples[j].plant, samples[j].initial, count), devices[d])
+            out[j] = jax.device_get(_chunk(*args, ts, integrator, objective, lanes))
+        return out
+
+    with concurrent.futures.ThreadPoolExecutor(len(devices)) as pool:
+        parts = {j: part for done in pool.map(on_device, range(len(devices))) for j, part in done.items()}
+    return {key: np.concatenate([parts[j][key] for j in range(len(starts))])[:size] for key in parts[0]}
+
+
+def held_out(problem, scenario: Scenario, switch: str, size: int | None = None) -> dict:
+    """`rollouts` of `scenario` on `problem`'s held-out batch (`[validate]`; its first
+    `size` rollouts if given), with the accurate adaptive solver and the scenario's limits."""
+    vc = problem.config["validate"]
+    integrator = Integrator(
+        solver="tsit5",
+        rtol=vc["rtol"],
+        atol=vc["atol"],
+        max_steps=vc["max_steps"],
+        y_max=scenario.integrator.y_max,
+        state_max=scenario.integrator.state_max,
+    )
+    return rollouts(
+        scenario,
+        switch,
+        problem.config["integrator"]["realisation"],
+        problem.sampler,
+        vc["seed"],
+        vc["size"] if size is None else size,
+        vc["t1"],
+        problem.config["objective"]["save_dt"],
+        integrator,
+        problem.objective,
+        vc["chunk"],
+    )
 
 
 def summarise(r: dict, alpha: float) -> dict:
@@ -134,7 +160,7 @@ def summarise(r: dict, alpha: float) -> dict:
 
 def validate(problem, tuned: Scenario, progress=print) -> dict:
     """Default (the base scenario) against `tuned` on the held-out batch."""
-    vc, oc = problem.config["validate"], problem.config["objective"]
+    vc = problem.config["validate"]
     alpha = vc["cvar_alpha"]
     report = {
         "held_out": {k: vc[k] for k in ("size", "seed", "t1", "switches", "rtol", "atol")},
@@ -146,28 +172,8 @@ def validate(problem, tuned: Scenario, progress=print) -> dict:
     for switch in vc["switches"]:
         raw = {}
         for name, sc in (("default", problem.base), ("tuned", tuned)):
-            integ = Integrator(
-                solver="tsit5",
-                rtol=vc["rtol"],
-                atol=vc["atol"],
-                max_steps=vc["max_steps"],
-                y_max=sc.integrator.y_max,
-                state_max=sc.integrator.state_max,
-            )
             progress(f"validate: {name} constants, {switch} switch, {vc['size']} held-out rollouts ...")
-            raw[name] = rollouts(
-                sc,
-                switch,
-                problem.config["integrator"]["realisation"],
-                problem.sampler,
-                vc["seed"],
-                vc["size"],
-                vc["t1"],
-                oc["save_dt"],
-                integ,
-                problem.objective,
-                vc["chunk"],
-            )
+            raw[name] = held_out(problem, sc, switch)
             report["rows"][f"{name}/{switch}"] = summarise(raw[name], alpha)
         d, t = raw["default"]["settled"], raw["tuned"]["settled"]
         report["paired"][switch] = {
