@@ -493,6 +493,32 @@ def test_cli_writes_a_loadable_tuned_scenario(tune_file, problem, tmp_path):
     # the scenario holds the tuned constants
     assert report["tuned_constants"]["gamma_k"] == pytest.approx(float(tuned.design.gamma_k), rel=1e-12)
     assert report["tuned_constants"]["K0"] == pytest.approx(float(tuned.design.K0), rel=1e-12)
+    # the training solve's check: its training loss at the defaults is iteration 0's (the
+    # same batch and solve, forward only), and on these mild rollouts the accurate solve
+    # (another solve) agrees with it on every fall and to 1e-3 in the loss
+    check = report["training_solve"]
+    assert check["n"] == 3 and set(check["rows"]) == {"default", "tuned"}
+    assert check["rows"]["default"]["loss_training"] == pytest.approx(report["training"]["first_loss"], rel=1e-12)
+    for r in check["rows"].values():
+        assert 0 < abs(r["loss_relative_error"]) < 1e-3  # two solves, close
+        assert r["fall_only_in_training"] == r["fall_only_in_accurate"] == 0
+    assert "The training solve (rk4, dt 0.01 s) against tsit5 rtol 1e-06" in (tmp_path / "validation.md").read_text()
+
+
+def test_training_solve_warns_past_one_percent_of_disagreeing_falls():
+    from jaxadapt.tune.validate import training_solve_warning
+
+    def check(only_training, only_accurate, n=400):
+        row = {
+            "fall_only_in_training": only_training,
+            "fall_only_in_accurate": only_accurate,
+            "loss_relative_error": 0.05,
+        }
+        return {"n": n, "training": {"solver": "rk4", "dt": 0.01}, "rows": {"tuned": row, "default": {}}}
+
+    assert training_solve_warning(check(3, 1)) is None  # 4 of 400: 1 %
+    w = training_solve_warning(check(4, 1))
+    assert "4 of 400 rollouts" in w and "1 only in the accurate one" in w and "dt 0.01" in w
 
 
 # ---------------------------------------------------------------- the tune file

@@ -181,6 +181,7 @@ t1 = 1.5
 switches = ["continuous"]
 rtol = 1e-6
 atol = 1e-8
+check_training_solve = false  # test_tune.py checks it
 """
 STEP = (3 + 1) * 4
 

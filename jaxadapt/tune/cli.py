@@ -82,7 +82,7 @@ def main(args) -> int:
     check_fresh(out, args.resume, method)
     from .search import gradient_budget, search
     from .train import plot_history, train
-    from .validate import markdown, validate, write
+    from .validate import markdown, training_solve, training_solve_warning, validate, write
 
     for w in problem.base.warnings:
         print(f"jaxadapt: warning: [problem] base: {w}", file=sys.stderr)
@@ -120,6 +120,12 @@ def main(args) -> int:
     }
     report["budget"] = budget
     write(report, out)
+    if problem.config["validate"]["check_training_solve"]:
+        tunables = {"default": problem.tunable, "tuned": result.tunable}
+        report["training_solve"] = training_solve(problem, tunables, progress=lambda m: print(m, flush=True))
+        write(report, out)
+        if w := training_solve_warning(report["training_solve"]):
+            print(f"jaxadapt: warning: {w}", file=sys.stderr)
     print(markdown(report))
     print(f"wrote {out / 'validation.json'} and {out / 'validation.md'}")
     return 0

@@ -175,6 +175,9 @@ class ValidateSection(Table):
     max_steps: Steps = 100_000
     chunk: Count = 128
     cvar_alpha: Fraction = 0.8
+    check_training_solve: Flag = Field(
+        True, description="also run the first training batch with the training and the accurate solve"
+    )
 
 
 class TuneFile(File):

@@ -7,6 +7,10 @@ runs under every switch of `[validate] switches` with the accurate adaptive
 solver on the batch engine (`jaxadapt.engine`); the rows report the success rate (settled: |y| < 0.01 rad from some
 saved time to the end, without a fall) with a 95 % Wilson interval, mean and
 CVaR of the objective's J, settling-time quantiles and peak torque.
+
+`training_solve` checks the training solve itself: the first training batch at the
+default and the tuned constants, with the training integrator and with the accurate
+one (docs/tuning.md, "How faithful the training solve is").
 """
 
 import concurrent.futures
@@ -27,7 +31,8 @@ from ..metrics import summary_reducer
 from ..scenario import Scenario
 from ..simulate import Integrator, save_times
 from ..sweep.samplers import draw_batch
-from .objective import Objective, aggregate, cost_reducer
+from .objective import Objective, aggregate, cost_reducer, make_batch
+from .params import Tunable
 
 #: rollouts integrated at once by the engine in a validation chunk
 LANES = 64
@@ -185,6 +190,74 @@ def validate(problem, tuned: Scenario, progress=print) -> dict:
     return report
 
 
+#: share of the first training batch whose fall the two solves may disagree on at the
+#: tuned constants before `training_solve` warns
+DISAGREE_WARN = 0.01
+
+
+def training_solve(problem, tunables: dict[str, Tunable], progress=print) -> dict:
+    """Each of `tunables` (name: constants) on the first training batch (drawn from the
+    full distribution) with the training integrator and with the accurate one (tsit5 at
+    `[validate]` rtol, atol; the training limits): both losses, and the rollouts that
+    fall in one solve only. Forward only (`search.forward_loss`)."""
+    from .search import forward_loss
+
+    vc, cfg = problem.config["validate"], problem.config["batch"]
+    training = problem.integrator
+    accurate = Integrator(
+        solver="tsit5",
+        rtol=vc["rtol"],
+        atol=vc["atol"],
+        max_steps=vc["max_steps"],
+        y_max=training.y_max,
+        state_max=training.state_max,
+    )
+    batch = make_batch(problem.sampler, problem.base, cfg["seed"], jnp.asarray(problem.batch_indices(0)))
+    ts = tuple(problem.ts.tolist())
+    rows = {}
+    for name, tunable in tunables.items():
+        progress(f"validate: the training solve against tsit5, {name} constants, {cfg['size']} rollouts ...")
+        params, static = eqx.partition(tunable, problem.spec)
+        (lt, pt), (la, pa) = (
+            jax.device_get(forward_loss(params, static, batch, ts, i, problem.objective)) for i in (training, accurate)
+        )
+        ft, fa = pt.status != 0, pa.status != 0
+        rows[name] = {
+            "loss_training": float(lt),
+            "loss_accurate": float(la),
+            "loss_relative_error": float((lt - la) / abs(la)),
+            "fallen_training": int(np.sum(ft)),
+            "fallen_accurate": int(np.sum(fa)),
+            "fall_only_in_training": int(np.sum(ft & ~fa)),
+            "fall_only_in_accurate": int(np.sum(fa & ~ft)),
+            "num_steps_accurate_p50": float(np.median(pa.num_steps)),
+        }
+    return {
+        "n": cfg["size"],
+        "seed": cfg["seed"],
+        "t1": float(problem.ts[-1]),
+        "training": {"solver": training.solver, "dt": training.dt},
+        "accurate": {"solver": "tsit5", "rtol": vc["rtol"], "atol": vc["atol"]},
+        "rows": rows,
+    }
+
+
+def training_solve_warning(check: dict, name: str = "tuned") -> str | None:
+    """A warning when the solves disagree on more than `DISAGREE_WARN` of the batch's
+    falls at the `name` constants: the design was trained partly on the discretisation."""
+    r, n = check["rows"][name], check["n"]
+    k = r["fall_only_in_training"] + r["fall_only_in_accurate"]
+    if k <= DISAGREE_WARN * n:
+        return None
+    return (
+        f"training solve: at the {name} constants {r['fall_only_in_training']} of {n} rollouts of the first "
+        f"training batch fall only in the training solve ({check['training']['solver']}, dt "
+        f"{check['training']['dt']:g}) and {r['fall_only_in_accurate']} only in the accurate one (loss "
+        f"{100 * r['loss_relative_error']:+.2g} %): the design was trained partly on the discretisation; "
+        "a smaller [integrator] dt trains on a more faithful solve (docs/tuning.md)"
+    )
+
+
 def _fmt(x, digits=3):
     if isinstance(x, float) and math.isinf(x):
         return "inf"
@@ -217,6 +290,24 @@ def markdown(report: dict) -> str:
             f"- {switch}: only tuned settles {p['only_tuned_settles']}, only default settles "
             f"{p['only_default_settles']}, both {p['both']}, neither {p['neither']}"
         )
+    if "training_solve" in report:
+        c = report["training_solve"]
+        lines += [
+            "",
+            f"The training solve ({c['training']['solver']}, dt {c['training']['dt']:g} s) against tsit5 rtol "
+            f"{c['accurate']['rtol']:g} on the first training batch ({c['n']} rollouts, seed {c['seed']}, "
+            f"{c['t1']:g} s):",
+            "",
+            "| constants | loss, training solve | loss, accurate | relative error | fallen, training / accurate "
+            "| fall only in training | fall only in accurate |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for name, r in c["rows"].items():
+            lines.append(
+                f"| {name} | {r['loss_training']:.6g} | {r['loss_accurate']:.6g} | {100 * r['loss_relative_error']:+.2g} % "
+                f"| {r['fallen_training']} / {r['fallen_accurate']} | {r['fall_only_in_training']} "
+                f"| {r['fall_only_in_accurate']} |"
+            )
     return "\n".join(lines) + "\n"
 
 
