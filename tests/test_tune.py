@@ -22,6 +22,7 @@ from jax.dtypes import float0
 from jaxadapt.design import certificate_margin, matching_gain, place_observer_poles, spr_pair
 from jaxadapt.errors import TuneFileError
 from jaxadapt.scenario import load
+from jaxadapt.simulate import Integrator
 from jaxadapt.tune import cli
 from jaxadapt.tune.config import from_dict, load_problem
 from jaxadapt.tune.objective import make_batch, split_blocks
@@ -232,6 +233,17 @@ def test_validation_chunks_take_no_batch_of_matrices(problem, monkeypatch):
     with pytest.raises(_Killed):
         validate.held_out(problem, problem.base, "continuous")
     assert len(lowered) == 1 and batched_lapack_calls(lowered[0]) == []
+
+
+def test_training_solve_check_takes_no_batch_of_matrices(problem, batch):
+    """The check of the training solve runs the forward loss with the adaptive solver
+    on every device at once (`validate.training_solve`): the same rule (lowered, not run)."""
+    from jaxadapt.tune.search import forward_loss
+
+    params, static = eqx.partition(problem.tunable, problem.spec)
+    accurate = Integrator(solver="tsit5", rtol=1e-6, atol=1e-8)
+    lowered = forward_loss.lower(params, static, batch, tuple(problem.ts.tolist()), accurate, problem.objective)
+    assert batched_lapack_calls(lowered) == []
 
 
 @pytest.fixture(scope="module")
