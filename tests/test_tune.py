@@ -246,6 +246,25 @@ def test_training_solve_check_takes_no_batch_of_matrices(problem, batch):
     assert batched_lapack_calls(lowered) == []
 
 
+def test_training_solve_check_takes_trained_constants_from_any_device(problem, monkeypatch):
+    """`train` leaves its constants on the first device; the check must hand them to
+    the batch's program uncommitted, or on 2 devices jit refuses them (seen)."""
+    from jaxadapt.tune import validate
+
+    params, static = eqx.partition(problem.tunable, problem.spec)
+    on_first = eqx.combine(jax.device_put(params, jax.devices()[0]), static)
+    seen = []
+
+    def spy(params, *args):
+        seen.extend(getattr(x, "committed", False) for x in jax.tree_util.tree_leaves(params))
+        raise _Killed
+
+    monkeypatch.setattr(validate, "forward_loss", spy)
+    with pytest.raises(_Killed):
+        validate.training_solve(problem, {"tuned": on_first}, progress=lambda m: None)
+    assert seen and not any(seen)
+
+
 @pytest.fixture(scope="module")
 def fell(batch):
     """`batch` with its first rollout started far out, so that it falls (stopped early)."""

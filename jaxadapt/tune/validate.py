@@ -33,6 +33,7 @@ from ..simulate import Integrator, save_times
 from ..sweep.samplers import draw_batch
 from .objective import Objective, aggregate, cost_reducer, make_batch
 from .params import Tunable
+from .search import forward_loss
 
 #: rollouts integrated at once by the engine in a validation chunk
 LANES = 64
@@ -109,18 +110,23 @@ def rollouts(
     return {key: np.concatenate([parts[j][key] for j in range(len(starts))])[:size] for key in parts[0]}
 
 
-def held_out(problem, scenario: Scenario, switch: str, size: int | None = None) -> dict:
-    """`rollouts` of `scenario` on `problem`'s held-out batch (`[validate]`; its first
-    `size` rollouts if given), with the accurate adaptive solver and the scenario's limits."""
-    vc = problem.config["validate"]
-    integrator = Integrator(
+def accurate(vc: dict, limits: Integrator) -> Integrator:
+    """The validation's solve (`[validate]` rtol, atol, max_steps) within `limits`' bounds."""
+    return Integrator(
         solver="tsit5",
         rtol=vc["rtol"],
         atol=vc["atol"],
         max_steps=vc["max_steps"],
-        y_max=scenario.integrator.y_max,
-        state_max=scenario.integrator.state_max,
+        y_max=limits.y_max,
+        state_max=limits.state_max,
     )
+
+
+def held_out(problem, scenario: Scenario, switch: str, size: int | None = None) -> dict:
+    """`rollouts` of `scenario` on `problem`'s held-out batch (`[validate]`; its first
+    `size` rollouts if given), with the accurate adaptive solver and the scenario's limits."""
+    vc = problem.config["validate"]
+    integrator = accurate(vc, scenario.integrator)
     return rollouts(
         scenario,
         switch,
@@ -200,26 +206,18 @@ def training_solve(problem, tunables: dict[str, Tunable], progress=print) -> dic
     full distribution) with the training integrator and with the accurate one (tsit5 at
     `[validate]` rtol, atol; the training limits): both losses, and the rollouts that
     fall in one solve only. Forward only (`search.forward_loss`)."""
-    from .search import forward_loss
-
     vc, cfg = problem.config["validate"], problem.config["batch"]
     training = problem.integrator
-    accurate = Integrator(
-        solver="tsit5",
-        rtol=vc["rtol"],
-        atol=vc["atol"],
-        max_steps=vc["max_steps"],
-        y_max=training.y_max,
-        state_max=training.state_max,
-    )
     batch = make_batch(problem.sampler, problem.base, cfg["seed"], jnp.asarray(problem.batch_indices(0)))
     ts = tuple(problem.ts.tolist())
     rows = {}
     for name, tunable in tunables.items():
         progress(f"validate: the training solve against tsit5, {name} constants, {cfg['size']} rollouts ...")
         params, static = eqx.partition(tunable, problem.spec)
+        params = jax.device_get(params)  # on the host: the batch's devices place it (train's lie on one)
         (lt, pt), (la, pa) = (
-            jax.device_get(forward_loss(params, static, batch, ts, i, problem.objective)) for i in (training, accurate)
+            jax.device_get(forward_loss(params, static, batch, ts, i, problem.objective))
+            for i in (training, accurate(vc, training))
         )
         ft, fa = pt.status != 0, pa.status != 0
         rows[name] = {
