@@ -196,8 +196,8 @@ def validate(problem, tuned: Scenario, progress=print) -> dict:
     return report
 
 
-#: share of the first training batch whose fall the two solves may disagree on at the
-#: tuned constants before `training_solve` warns
+#: share of the first training batch that may fall in one solve only, at the tuned
+#: constants, before `training_solve_warning` warns
 DISAGREE_WARN = 0.01
 
 
@@ -241,8 +241,8 @@ def training_solve(problem, tunables: dict[str, Tunable], progress=print) -> dic
 
 
 def training_solve_warning(check: dict, name: str = "tuned") -> str | None:
-    """A warning when the solves disagree on more than `DISAGREE_WARN` of the batch's
-    falls at the `name` constants: the design was trained partly on the discretisation."""
+    """A warning when more than `DISAGREE_WARN` of the batch's rollouts fall in one
+    solve only at the `name` constants: the design was trained partly on the discretisation."""
     r, n = check["rows"][name], check["n"]
     k = r["fall_only_in_training"] + r["fall_only_in_accurate"]
     if k <= DISAGREE_WARN * n:
