@@ -208,6 +208,7 @@ def training_solve(problem, tunables: dict[str, Tunable], progress=print) -> dic
     fall in one solve only. Forward only (`search.forward_loss`)."""
     vc, cfg = problem.config["validate"], problem.config["batch"]
     training = problem.integrator
+    solves = (training, accurate(vc, training))
     batch = make_batch(problem.sampler, problem.base, cfg["seed"], jnp.asarray(problem.batch_indices(0)))
     ts = tuple(problem.ts.tolist())
     rows = {}
@@ -216,8 +217,7 @@ def training_solve(problem, tunables: dict[str, Tunable], progress=print) -> dic
         params, static = eqx.partition(tunable, problem.spec)
         params = jax.device_get(params)  # on the host: the batch's devices place it (train's lie on one)
         (lt, pt), (la, pa) = (
-            jax.device_get(forward_loss(params, static, batch, ts, i, problem.objective))
-            for i in (training, accurate(vc, training))
+            jax.device_get(forward_loss(params, static, batch, ts, i, problem.objective)) for i in solves
         )
         ft, fa = pt.status != 0, pa.status != 0
         rows[name] = {
