@@ -339,18 +339,21 @@ def _device_digests(tune_file) -> tuple[int, str, int, str]:
     try:
         batch = make_batch(problem.sampler, problem.base, 5, jnp.arange(12))
         out = loss_and_grad(params, static, batch, tuple(problem.ts.tolist()), problem.integrator, problem.objective)
-        used = objective.batch_mesh(12).size
     finally:
         objective.BLOCK = block
     rows = held_out(problem, problem.base, "continuous", size=8)
     assert rows["J"].shape == (8,) and np.all(rows["num_steps"] > 0)
-    return used, digest(out), min(len(jax.devices()), 2), digest([rows[k] for k in sorted(rows)])
+    # the threads each ran on (4 blocks, 2 chunks), all the first device's on the CPU
+    used = objective.places(4), objective.places(2)
+    assert all(d == jax.devices()[0] for d in used[0] + used[1])
+    return len(used[0]), digest(out), len(used[1]), digest([rows[k] for k in sorted(rows)])
 
 
 def test_gradient_is_the_same_on_one_and_two_devices(tune_file):
-    """The batch's blocks are shared by the devices, and the loss, every rollout's
-    parts and the gradient come out bitwise the same on 2 devices (a subprocess) as on
-    this process's one; so do the validation's rows, whose chunks the devices share too."""
+    """The batch's blocks are shared by a thread per device, and the loss, every
+    rollout's parts and the gradient come out bitwise the same on 2 devices (a
+    subprocess) as on this process's one; so do the validation's rows, whose chunks
+    the threads share too."""
     import os
     import subprocess
     import sys

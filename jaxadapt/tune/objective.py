@@ -226,6 +226,18 @@ def batch_mesh(n: int) -> Mesh:
     return Mesh(np.array(devices[: max(k for k in range(1, min(len(devices), nb) + 1) if nb % k == 0)]), (_AXIS,))
 
 
+def places(k: int) -> list:
+    """Where `k` single-device programs run side by side, a thread each (the
+    gradient's blocks, the validation's chunks), at most one per device: on the
+    CPU the first device each time, whose one executable then runs on every core
+    at once (host devices share the same cores, and each would compile the program
+    again: measured, 37 s against 63 s for tuning's first gradient on 2 cores);
+    elsewhere the first `k` devices."""
+    devices = jax.devices()
+    k = max(1, min(k, len(devices)))
+    return [devices[0]] * k if devices[0].platform == "cpu" else devices[:k]
+
+
 def replicated(n: int) -> NamedSharding:
     """Where a batch of `n` leaves its gradient: put the trained leaves (and the
     optimiser's state) there too, so that every iteration calls one compiled program."""

@@ -31,7 +31,7 @@ import optax
 from ..errors import CheckpointError
 from ..files import atomic_write, npz_bytes, rotate_write, set_aside
 from .config import Problem
-from .objective import CostParts, batch_mesh, block_parts, loss_of_parts, make_batch, split_blocks
+from .objective import CostParts, block_parts, loss_of_parts, make_batch, places, split_blocks
 from .params import Tunable
 
 CHECKPOINT = "checkpoint.npz"
@@ -66,16 +66,17 @@ def loss_and_grad(params, static, batch, ts, integrator, objective):
 
     Bitwise the same on any number of devices: each block of the batch
     (`split_blocks`) is one call of one single-device program, its forward pass and
-    then its reverse pass (`jax.vjp`), the blocks dealt to the devices in turn (they
-    run side by side); the parts, the loss and the sum of the blocks' gradients (in
+    then its reverse pass (`jax.vjp`), the blocks dealt in turn to a thread per
+    device (`places`: on the CPU every thread calls the first device's program,
+    compiled once); the parts, the loss and the sum of the blocks' gradients (in
     block order) are computed on the first device. (One program over all blocks,
     `jax.shard_map` over the devices, gave gradients that differed in the last bits
     between 1 and 2 devices: docs/tuning.md.) The outputs lie on the first device,
     as plain single-device arrays: keep the parameters there too, so that the
     first iteration and every later one, and any caller, run the same programs."""
     n = batch.K_factor.shape[0]
-    devices = list(batch_mesh(n).devices.flat)
     blocks = split_blocks(batch)
+    devices = places(len(blocks))
     size = blocks[0].K_factor.shape[0]
 
     def block_fn(p, b):

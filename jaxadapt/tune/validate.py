@@ -31,7 +31,7 @@ from ..metrics import summary_reducer
 from ..scenario import Scenario
 from ..simulate import Integrator, save_times
 from ..sweep.samplers import draw_batch
-from .objective import Objective, aggregate, cost_reducer, make_batch
+from .objective import Objective, aggregate, cost_reducer, make_batch, places
 from .params import Tunable
 from .search import forward_loss
 
@@ -85,7 +85,7 @@ def rollouts(
 ) -> dict:
     """Per-rollout numbers of `size` held-out rollouts of `scenario` (numpy), in
     chunks of `chunk`: each chunk one call of one single-device program (`_chunk`),
-    the chunks dealt to the devices in turn, a thread per device (as the gradient's
+    the chunks dealt in turn to a thread per device (`places`, as the gradient's
     blocks, `train.loss_and_grad`). So the rows are bitwise the same on any number of
     devices; one `jax.shard_map` over the devices was not (its J and peak |u|
     differed in the last bits between 1 and 2 devices)."""
@@ -93,7 +93,7 @@ def rollouts(
     ts = tuple(save_times(t1, save_dt).tolist())
     lanes = LANES if chunk % LANES == 0 else chunk
     starts = range(0, size, chunk)
-    devices = jax.devices()[: len(starts)]
+    devices = places(len(starts))
     # drawn here, full chunks always (one shape), the last one cut below
     samples = [jax.device_get(draw_batch(sampler, scenario, seed, jnp.arange(s, s + chunk))) for s in starts]
 
