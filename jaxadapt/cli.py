@@ -23,7 +23,7 @@ def _simulate(args):
     from .scenario import load
 
     scenario = load(args.scenario)
-    check_file(args.out, "--out")
+    check_file(args.out, "--out", inputs=[args.scenario])
     if args.plots:
         from . import plots
 
@@ -48,10 +48,13 @@ def _simulate(args):
 
 
 def _reproduce(args):
+    from .errors import OutputError
     from .files import check_dir
     from .reproduce import output_files, reproduce
 
-    check_dir(args.out, "--out", files=output_files())
+    out = check_dir(args.out, "--out", files=output_files())
+    if (out / "manifest.json").exists():  # reproduce's summary.json would replace the sweep's
+        raise OutputError(f"--out: {out} holds a sweep (manifest.json); name another folder")
     summary = reproduce(args.out, progress=lambda msg: print(msg, flush=True))
     failed = [k for k, v in summary.items() if not v["settled"]]
     print(
@@ -173,6 +176,19 @@ def main(argv=None) -> int:
                 os.environ[k] = v
 
 
+def console() -> None:
+    """The `jaxadapt` command: `main`, and after an interrupt an exit that does not
+    wait for work in flight in other threads (a compile: waiting delayed the exit,
+    and tearing XLA down beside it aborted the process). Results are written
+    atomically, so nothing half-written is left behind."""
+    code = main()
+    if code == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 def _main(argv) -> int:
     args = _parser().parse_args(argv)
     if args.memory_limit is not None:
@@ -211,4 +227,4 @@ def _main(argv) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

@@ -127,9 +127,19 @@ def _check_parent(path: Path, option: str) -> None:
     _writable(anc, option, path)
 
 
-def check_file(path, option: str = "--out") -> Path:
-    """Refuse an output file path that is a directory or cannot be written."""
-    path = Path(path)
+def _named(path, option: str) -> Path:
+    if not str(path).strip():  # Path("") is the working directory
+        raise OutputError(f"{option}: empty path; name the output")
+    return Path(path)
+
+
+def check_file(path, option: str = "--out", inputs=()) -> Path:
+    """Refuse an output file path that is a directory, one of the command's
+    `inputs`, or cannot be written."""
+    path = _named(path, option)
+    for given in inputs:
+        if path.exists() and Path(given).exists() and os.path.samefile(path, given):
+            raise OutputError(f"{option}: {path} is the input file {given}; name another output")
     if path.is_dir():
         raise OutputError(f"{option}: {path} is a directory, not a file; name the file to write")
     if path.exists() and not path.is_file():
@@ -141,7 +151,7 @@ def check_file(path, option: str = "--out") -> Path:
 def check_dir(path, option: str = "--out", files=(), dirs=()) -> Path:
     """Refuse an output folder that is a file or cannot be written; inside it, the
     `files` it will hold must not be folders and the `dirs` must not be files."""
-    path = Path(path)
+    path = _named(path, option)
     if path.exists() and not path.is_dir():
         raise OutputError(f"{option}: {path} is a file, not a directory; name a folder")
     if path.is_dir():

@@ -217,6 +217,10 @@ def read_toml(path, field: str | None = None) -> tuple[dict, str]:
     """(parsed, text) of a TOML file; a missing or malformed file is a ScenarioError
     naming the file, or the `field` that pointed to it."""
     path = Path(path)
+    if "\0" in str(path):
+        raise ScenarioError(
+            f"{field}: the path {str(path)!r} holds a NUL character" if field else "the path holds a NUL"
+        )
     try:
         text = path.read_bytes().decode()
         return tomllib.loads(text), text
@@ -397,6 +401,11 @@ def from_dict(raw: dict) -> Scenario:
         state_max=s.state_max,
     )
     warnings = k0_warnings(A, C, plant, A_m, c.K0, nominal if _same(plant, model) else None)
+    if s.dt is None and s.rtol < FLOAT32_RTOL and not jax.config.jax_enable_x64:
+        warnings += (
+            f"[simulation] rtol = {s.rtol:g} in float32 (--float32): below what float32 resolves, so steps "
+            f"shrink until max_steps stops the run; use rtol >= {FLOAT32_RTOL:g}, or float64",
+        )
     return Scenario(cfg, plant, design, initial, integrator, save_times(s.t1, s.save_dt), nominal, warnings)
 
 
@@ -418,6 +427,10 @@ def check_save_grid(t1, save_dt, n, m, p, realisation, where) -> int:
         limits.COPIES * count * per_time * limits.ITEM, f"the save grid ({count:,} times x {per_time} values)", where
     )
     return count
+
+
+#: the tightest adaptive tolerance to use in float32 (its epsilon is 1.2e-7; the benchmark's float32 rows use it)
+FLOAT32_RTOL = 1e-5
 
 
 def k0_warnings(A, C, plant, A_m, K0, truth=None) -> tuple[str, ...]:

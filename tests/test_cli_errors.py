@@ -151,6 +151,60 @@ CASES = [
         2,
         ["manifest.json", "damaged"],
     ),
+    (
+        "sweep manifest of the wrong shape",
+        {"o/manifest.json": '{"files": {"sweep": null}}'},
+        "sweep sweep.toml --out o --resume",
+        2,
+        ["manifest.json", "damaged", "not a JSON object"],
+    ),
+    # ---- sizes that would exhaust the memory (the probes of 2026-12-22: an OOM kill)
+    (
+        "sweep lanes beyond the memory limit",
+        {"lanes.toml": SWEEP.replace("lanes = 2", "lanes = 1000000")},
+        "sweep lanes.toml --out o",
+        2,
+        ["[sweep] lanes = 1000000", "the engine's queues", "GB", "--memory-limit"],
+    ),
+    (
+        "sweep table beyond the memory limit",
+        {"big.toml": SWEEP.replace("n = 2", "n = 1000000000000")},
+        "sweep big.toml --out o",
+        2,
+        ["[sweep] n", "the table (1,000,000,000,000 rows", "GB"],
+    ),
+    # ---- results and inputs never overwritten by another command
+    ("simulate --out is its input", {}, "simulate s.toml --out s.toml", 2, ["--out", "s.toml is the input file"]),
+    (
+        "sweep into another command's folder",
+        {"o/summary.json": "{}"},
+        "sweep sweep.toml --out o",
+        2,
+        ["o holds summary.json but no manifest.json", "--resume"],
+    ),
+    ("reproduce into a sweep's folder", {"o/manifest.json": "{}"}, "reproduce --out o", 2, ["o holds a sweep"]),
+    # ---- paths inside files
+    (
+        "sweep base with a NUL",
+        {"nul.toml": SWEEP.replace(f'base = "{FIG5}"', f'base = "{FIG5}\\u0000x"')},
+        "sweep nul.toml --out o",
+        2,
+        ["[sweep] base", "NUL"],
+    ),
+    (
+        "tune base with a NUL",
+        {"nul.toml": TUNE.replace(f'base = "{FIG5}"', f'base = "{FIG5}\\u0000x"')},
+        "tune nul.toml --out t",
+        2,
+        ["[problem] base", "NUL"],
+    ),
+    (
+        "sweep: an error in the base scenario names the base",
+        {"bad.toml": "[plant]\nL1 = 0.0\n", "sb.toml": SWEEP.replace(f'base = "{FIG5}"', 'base = "bad.toml"')},
+        "sweep sb.toml --out o",
+        2,
+        ["(over [sweep] base bad.toml) [plant] L1", "positive"],
+    ),
 ]
 
 
@@ -186,6 +240,34 @@ def test_bad_input(case, extra, command, code, words, tmp_path, monkeypatch, cap
         assert word in lines[0], f"{word!r} not in {lines[0]!r}"
     assert "simulating" not in out and "tuning" not in out  # refused before any work
     assert _snapshot(tmp_path) == before  # nothing written, no temporary file left
+
+
+@pytest.mark.parametrize("command", ["simulate s.toml --out", "sweep sweep.toml --out", "reproduce --out"])
+def test_empty_out_is_refused(command, tmp_path, monkeypatch, capsys):
+    """`--out ""` (an unset variable in a script) would write into the working folder."""
+    _setup(tmp_path, {})
+    monkeypatch.chdir(tmp_path)
+    before = _snapshot(tmp_path)
+    assert cli.main([*command.split(), ""]) == 2
+    assert capsys.readouterr().err.strip() == "jaxadapt: error: --out: empty path; name the output"
+    assert _snapshot(tmp_path) == before
+
+
+def test_float32_with_a_tolerance_below_its_precision_warns(tmp_path, monkeypatch, capsys):
+    """rtol 1e-8 (the default) in float32 shrinks the steps until max_steps stops a
+    run: the scenario says so (a warning, printed and kept in the summaries)."""
+    import jax
+
+    from jaxadapt.scenario import load
+
+    (tmp_path / "s.toml").write_text(TINY)
+    try:
+        jax.config.update("jax_enable_x64", False)
+        warned = load(tmp_path / "s.toml").warnings
+    finally:
+        jax.config.update("jax_enable_x64", True)
+    assert any("rtol = 1e-08 in float32" in w for w in warned), warned
+    assert not any("float32" in w for w in load(tmp_path / "s.toml").warnings)
 
 
 def test_tune_in_float32_says_it_needs_float64(tmp_path, monkeypatch, capsys):
@@ -290,6 +372,64 @@ def test_no_traceback_in_a_real_process(tmp_path):
             [sys.executable, "-m", "jaxadapt.cli", *args], capture_output=True, text=True, cwd=tmp_path, timeout=600
         )
         assert p.returncode == 2 and words in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_interrupt_while_compiling_exits_cleanly(tmp_path):
+    """Ctrl-C while a sweep's programs compile (an empty cache) ends the process at
+    once with exit 130 and one line: it used to wait for the compile and then abort
+    in XLA's teardown (SIGABRT, "terminate called ...")."""
+    import signal
+
+    _setup(tmp_path, {})
+    env = {**os.environ, "JAXADAPT_CACHE_DIR": str(tmp_path / "cache")}
+    p = subprocess.Popen(
+        [sys.executable, "-m", "jaxadapt.cli", "sweep", "sweep.toml", "--out", "o"],
+        cwd=tmp_path,
+        env=env,
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
+    )
+    seen = ""
+    while "compiling" not in seen and p.poll() is None:  # tqdm's postfix while it compiles
+        seen += p.stderr.read(1)
+    p.send_signal(signal.SIGINT)
+    err = seen + p.communicate(timeout=300)[1]
+    assert p.returncode == 130, err
+    assert "jaxadapt: interrupted" in err and "terminate" not in err and "Traceback" not in err, err
+
+
+def test_interrupted_prepare_does_not_wait_for_the_compiles(tmp_path, monkeypatch):
+    """An interrupt in the main thread (here: in the draws, which run while the engine
+    programs compile in a pool) leaves `Runner.prepare` at once; waiting for a compile
+    delayed the exit by the compile's length."""
+    import threading
+
+    from jaxadapt.sweep.runner import Runner
+    from jaxadapt.sweep.spec import load_spec
+
+    _setup(tmp_path, {})
+    spec = load_spec(tmp_path / "sweep.toml")
+    runner = Runner(spec)
+    release, finished = threading.Event(), threading.Event()
+
+    class Slow:
+        def compile(self):
+            release.wait(30)
+            finished.set()
+
+    def interrupted(*_):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "engine_program", lambda *_: (object(), None, ()))
+    monkeypatch.setattr(runner, "engine_lowered", lambda *_: Slow())
+    monkeypatch.setattr(runner, "draw", interrupted)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            runner.prepare([(spec.cases[0], "adaptive")])
+        assert not finished.is_set()  # left while the compile still ran
+    finally:
+        release.set()
 
 
 def test_sweep_and_tune_use_every_core_by_default(monkeypatch):

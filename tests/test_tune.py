@@ -521,7 +521,8 @@ def test_cli_writes_a_loadable_tuned_scenario(tune_file, problem, tmp_path):
     for name in ("tuned.toml", "history.csv", "loss.png", "validation.json", "validation.md", "checkpoint.npz"):
         assert (tmp_path / name).exists(), name
     tuned = load(tmp_path / "tuned.toml")
-    report = json.loads((tmp_path / "validation.json").read_text())
+    strict = lambda c: pytest.fail(f"validation.json holds {c}, not JSON")  # noqa: E731
+    report = json.loads((tmp_path / "validation.json").read_text(), parse_constant=strict)
     assert set(report["rows"]) == {"default/continuous", "tuned/continuous"}
     assert report["rows"]["tuned/continuous"]["n"] == 4
     # the scenario holds the tuned constants
@@ -700,3 +701,16 @@ def test_damaged_checkpoint_is_detected(problem, tmp_path, damage, capsys):
     assert _load_latest(tmp_path, problem, params, opt_state) is None
     err = capsys.readouterr().err
     assert err.count(": damaged, ") == 2 and "no usable checkpoint left; starting from iteration 0" in err
+
+
+def test_validation_json_has_null_for_non_finite_numbers():
+    """A median settling time where half never settle is inf: JSON has no Infinity,
+    so validation.json holds null there (as reproduce's summary does)."""
+    from jaxadapt.tune.validate import _json_ready
+
+    report = {"p50": np.float64(np.inf), "rows": [np.nan, np.int64(3), jnp.asarray(2.5)], "ok": (True, "x", None)}
+    assert json.loads(json.dumps(_json_ready(report), allow_nan=False)) == {
+        "p50": None,
+        "rows": [None, 3, 2.5],
+        "ok": [True, "x", None],
+    }

@@ -292,7 +292,8 @@ class Runner:
         compiles, and the compiles run side by side, so that on a cold cache they share
         the machine's cores. The samplers compile and run meanwhile, in this thread."""
         futures = {}
-        with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(len(units), os.cpu_count() or 1))) as pool:
+        pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(len(units), os.cpu_count() or 1)))
+        try:
             for case, controller in units:
                 program = self.engine_program(case, controller)[0]
                 if program not in self._compiled and program not in futures:
@@ -302,7 +303,9 @@ class Runner:
             # client (benchmarks/repro_thread_deadlock.py)
             for case in {case.name: case for case, _ in units}.values():
                 self.draw(case, [0])
-        self._compiled.update({program: f.result() for program, f in futures.items()})
+            self._compiled.update({program: f.result() for program, f in futures.items()})
+        finally:  # interrupted: do not wait for the compiles
+            pool.shutdown(wait=False, cancel_futures=True)
 
     def _engine_chunk(self, case: Case, controller: str, indices, on_block) -> dict:
         indices = np.asarray(indices)

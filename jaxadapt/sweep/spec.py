@@ -361,6 +361,8 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
         swhere = "[sample]" if "sample" not in craw else f"[cases.{cname}.sample] (merged with [sample])"
         merged = _merge(_merge(base_raw, raw.get("scenario", {})), craw.get("scenario", {}))
         swhere_sc = "[scenario]" if "scenario" not in craw else f"[cases.{cname}.scenario] (merged with [scenario])"
+        if sw.base is not None:  # the value may be the base file's
+            swhere_sc += f" (over [sweep] base {sw.base})"
         scenario, merged = _build_scenario(merged, swhere_sc, sw.steps_per_second)
         if cases and _layout(cases[0].scenario) != _layout(scenario):
             raise ScenarioError(
@@ -398,11 +400,23 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
     return spec
 
 
+#: copies of a queued rollout's state and row the streaming engine holds (its inputs,
+#: the queue, the outputs, the host copy: a sweep with lanes = 100,000 on 2 devices peaked
+#: at 18.6 GB, 3.5 copies)
+ENGINE_COPIES = 4
+#: copies of the table held at the end (the rows, the columns, the CSV text)
+TABLE_COPIES = 4
+
+
 def check_sweep_memory(spec: SweepSpec, devices: int) -> None:
-    """Refuse a sweep whose kept trajectories or, on the "diffrax" engine, whose
-    in-flight batch (`lanes` rollouts per device, each saving its trace at every
-    save time) exceed the memory limit (`jaxadapt.limits`). The streaming engine
-    keeps no trace."""
+    """Refuse a sweep whose table, kept trajectories or in-flight batch exceed the
+    memory limit (`jaxadapt.limits`). In flight: on the "diffrax" engine `lanes`
+    rollouts per device, each saving its trace at every save time; on the
+    streaming engine a queue of `QUEUE_LANES` x `lanes` rollouts per device, each
+    its state and row in a few copies (`ENGINE_COPIES`)."""
+    from .runner import QUEUE_LANES
+    from .store import RESULTS, columns
+
     for case in spec.cases:
         sc = case.scenario
         n, m = sc.design.A.shape[0], sc.design.C.shape[0]
@@ -412,6 +426,15 @@ def check_sweep_memory(spec: SweepSpec, devices: int) -> None:
             where = f"[sweep] lanes = {spec.lanes} x {devices} device(s), [simulation] save_dt (case {case.name})"
             batch = spec.lanes * devices * len(sc.ts)
             limits.check_memory(batch * per_time, f"the batch in flight ({batch:,} saved rollout-times)", where)
+        else:
+            p = np.asarray(sc.initial.plant).shape[0]
+            per_rollout = limits.state_size(n, m, p, sc.design.realisation) + len(RESULTS) + 3 * n * m
+            queued = spec.lanes * QUEUE_LANES * devices
+            limits.check_memory(
+                ENGINE_COPIES * queued * per_rollout * limits.ITEM,
+                f"the engine's queues ({queued:,} rollouts of {per_rollout} values)",
+                f"[sweep] lanes = {spec.lanes} x {devices} device(s) (case {case.name})",
+            )
         if spec.trajectories:
             count = limits.save_count(t1, spec.trajectory_dt, "[sweep] trajectory_dt")
             kept = min(spec.trajectories, case.n) * count
@@ -420,6 +443,12 @@ def check_sweep_memory(spec: SweepSpec, devices: int) -> None:
                 f"the kept trajectories ({kept:,} rollout-times)",
                 f"[sweep] trajectories, trajectory_dt (case {case.name})",
             )
+    width = len(columns(spec))
+    limits.check_memory(
+        TABLE_COPIES * spec.total * width * limits.ITEM,
+        f"the table ({spec.total:,} rows of {width} columns)",
+        "[sweep] n (or [cases.NAME] n, the grid's size)",
+    )
 
 
 def controller_design(design, controller: str):

@@ -128,6 +128,11 @@ class Store:
                 have = json.loads(path.read_text())
                 if not isinstance(have, dict):
                     raise ValueError("not a JSON object")
+                files, hashes = have.get("files", {}), have.get("sha256", {})
+                if not (isinstance(files, dict) and isinstance(hashes, dict)):
+                    raise ValueError("its files and sha256 entries are not JSON objects")
+                if not all(isinstance(v, dict) for v in files.values()):
+                    raise ValueError("an entry of its files is not a JSON object")
             except (ValueError, UnicodeDecodeError) as e:
                 raise ResumeError(
                     f"{path}: damaged ({e}), so its chunks cannot be verified; remove the folder "
@@ -138,6 +143,13 @@ class Store:
             self.manifest.setdefault("sha256", {})
             self._verify()
         else:
+            found = [name for name in ("rollouts.csv", "summary.json", "chunks") if (self.out / name).exists()]
+            if found and writer and not resume:
+                raise ResumeError(
+                    f"{self.out} holds {', '.join(found)} but no {MANIFEST}: not a sweep's folder (another "
+                    "command's outputs, or a sweep whose manifest was removed); choose another --out, or pass "
+                    "--resume to recompute it in place"
+                )
             self.manifest = {
                 **want,
                 "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),

@@ -255,6 +255,8 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     """Validate a tune file given as nested dicts; `base` is relative to `root`."""
     file = parse(TuneFile, raw, TuneFileError)
     t, b, o, i, p, v = file.tunable, file.batch, file.objective, file.integrator, file.optimizer, file.validate_
+    if "\0" in file.problem.base:
+        raise ScenarioError(f"[problem] base: the path {file.problem.base!r} holds a NUL character")
     resolved = (Path(root) / file.problem.base).resolve()
     try:
         base = load(resolved)

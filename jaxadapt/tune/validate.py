@@ -319,7 +319,22 @@ def _budget_line(b: dict) -> str:
     return line + "."
 
 
+def _json_ready(x):
+    """`x` with numbers as floats and the non-finite ones (a median settling time
+    where half never settle) as None: JSON has no Infinity."""
+    if isinstance(x, dict):
+        return {k: _json_ready(v) for k, v in x.items()}
+    if isinstance(x, np.ndarray | np.generic | jax.Array):
+        return _json_ready(np.asarray(x).tolist())
+    if isinstance(x, list | tuple):
+        return [_json_ready(v) for v in x]
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    return x
+
+
 def write(report: dict, out) -> None:
     out = Path(out)
-    atomic_write(out / "validation.json", lambda tmp: Path(tmp).write_text(json.dumps(report, indent=2, default=float)))
+    text = json.dumps(_json_ready(report), indent=2, allow_nan=False)
+    atomic_write(out / "validation.json", lambda tmp: Path(tmp).write_text(text))
     atomic_write(out / "validation.md", lambda tmp: Path(tmp).write_text(markdown(report)))
