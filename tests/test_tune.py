@@ -714,3 +714,19 @@ def test_validation_json_has_null_for_non_finite_numbers():
         "rows": [None, 3, 2.5],
         "ok": [True, "x", None],
     }
+
+
+def test_tuned_constants_that_make_no_scenario_are_not_written(problem, tmp_path):
+    """A diverged training (learning_rate 1e11 was seen) gives constants no scenario
+    accepts: tuned.toml is checked before it is written, and the error names the
+    optimiser's settings, not a field of the user's file."""
+    from jaxadapt.errors import ScenarioError
+    from jaxadapt.tune.cli import write_tuned
+
+    wild = eqx.tree_at(lambda t: t.observer_poles, problem.tunable, jnp.full_like(problem.tunable.observer_poles, 1e9))
+    with pytest.raises(ScenarioError, match=r"tuned.toml: not written.*G0.*learning_rate"):
+        write_tuned(tmp_path, problem, wild)
+    assert list(tmp_path.iterdir()) == []
+    tuned = write_tuned(tmp_path, problem, problem.tunable)  # the defaults: written and loaded
+    assert [p.name for p in tmp_path.iterdir()] == ["tuned.toml"]
+    np.testing.assert_allclose(tuned.design.G0, problem.base.design.G0, rtol=1e-9)

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ScenarioError
 from ..files import atomic_write
 from ..scenario import load, to_toml
 from .params import Tunable
@@ -49,16 +50,31 @@ def scenario_config(base_config: dict, tunable: Tunable) -> dict:
 
 
 def write_tuned(out: Path, problem, tunable: Tunable):
-    """DIR/tuned.toml, checked by loading it back as a scenario."""
+    """DIR/tuned.toml, checked by loading it back as a scenario before it replaces
+    anything (constants that make no valid scenario, e.g. from a diverged training,
+    are an error naming the optimiser's settings)."""
     cfg = scenario_config(problem.base.config, tunable)
+    line = lambda x: str(x).replace("\n", "\\n").replace("\r", "\\r")  # noqa: E731 - a comment stays one line
     header = (
-        f"# Tuned by `jaxadapt tune {problem.path}` from the base scenario {problem.config['problem']['base']}.\n"
+        f"# Tuned by `jaxadapt tune {line(problem.path)}` from the base scenario "
+        f"{line(problem.config['problem']['base'])}.\n"
         f"# Method: {problem.config['optimizer']['method']}. "
         f"Trained leaves: {', '.join(problem.config['tunable']['train'])}.\n"
     )
-    path = out / TUNED
-    atomic_write(path, lambda tmp: Path(tmp).write_text(header + to_toml(cfg)))
-    return load(path)
+    path, loaded = out / TUNED, []
+
+    def write_checked(tmp):
+        Path(tmp).write_text(header + to_toml(cfg))
+        try:
+            loaded.append(load(tmp))
+        except ScenarioError as e:
+            raise ScenarioError(
+                f"{path}: not written, the tuned constants make no valid scenario ({e}); the training "
+                "diverged: lower [optimizer] learning_rate or clip_norm"
+            ) from None
+
+    atomic_write(path, write_checked)
+    return loaded[0]
 
 
 def _plan(problem) -> str:
