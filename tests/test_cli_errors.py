@@ -183,6 +183,13 @@ CASES = [
         ["o holds summary.json but no manifest.json", "--resume"],
     ),
     ("reproduce into a sweep's folder", {"o/manifest.json": "{}"}, "reproduce --out o", 2, ["o holds a sweep"]),
+    (
+        "tune: a leaf trained twice",
+        {"twice.toml": TUNE + '[tunable]\ntrain = ["K0", "K0"]\n'},
+        "tune twice.toml --out t",
+        2,
+        ["[tunable] train", "K0 named more than once"],
+    ),
     # ---- paths inside files
     (
         "sweep base with a NUL",

@@ -185,10 +185,13 @@ def test_resume_after_crash_gives_identical_table(reference, tmp_path, monkeypat
     assert len(list((out / "chunks").glob("*.npz"))) == 3 and not (out / "rollouts.csv").exists()
     # a kill during a write leaves only a temporary file, which is not a chunk
     (out / "chunks" / ".default.frozen.00000.npz.abc123.npz").write_bytes(b"half a file")
+    (out / "plots").mkdir()
+    (out / "plots" / ".basin.png.abc123.png").write_bytes(b"half a plot")  # a kill while plotting
     with pytest.raises(ResumeError, match="--resume"):
         run_sweep(spec, out, progress=False, plots=False)
     run_sweep(spec, out, resume=True, progress=False, plots=False)
     assert (out / "rollouts.csv").read_text() == reference
+    assert not [p for p in out.rglob(".*") if p.is_file()]  # the temporaries are gone
 
 
 def _cpu_seconds(pid: int) -> float:

@@ -185,6 +185,7 @@ class Store:
         if self.writer:
             for folder in ("chunks", "trajectories"):
                 remove_stale_temporaries(self.out / folder, ".*.npz.*")
+            remove_stale_temporaries(self.out / "plots", ".*.png.*")  # a kill while plotting
         missing, bad = [], []
         for case, controller, k, start, stop in self.chunks():
             path = self.chunk_path(case.name, controller, k)

@@ -62,6 +62,8 @@ def _train(value):
             fail(f"unknown leaf {name!r} (known: {', '.join(TRAINABLE)})")
     if not value:
         fail("name at least one leaf")
+    if twice := sorted({x for x in value if value.count(x) > 1}):
+        fail(f"{', '.join(twice)} named more than once")
     return value
 
 
