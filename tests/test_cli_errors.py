@@ -64,6 +64,13 @@ CASES = [
     ),
     ("sweep --out is a file", {"afile": "x"}, "sweep sweep.toml --out afile", 2, ["--out", "is a file"]),
     ("sweep: chunks is a file", {"o/chunks": "x"}, "sweep sweep.toml --out o", 2, ["chunks", "is a file"]),
+    (
+        "sweep: a plot's name is a folder",
+        {"o/plots/histograms.png/": None},
+        "sweep sweep.toml --out o",
+        2,
+        ["histograms.png", "is a directory"],
+    ),
     ("tune --out is a file", {"afile": "x"}, "tune tune.toml --out afile", 2, ["--out", "is a file"]),
     # ---- other inputs (issue 9, 3)
     ("scenario is a directory", {"adir/": None}, "simulate adir --out r.npz", 2, ["adir", "is a directory"]),

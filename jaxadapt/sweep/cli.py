@@ -18,7 +18,11 @@ def main(args) -> int:
     spec = load_spec(args.file)
     if getattr(args, "engine", None):
         spec = spec.with_engine(args.engine)
-    check_dir(args.out, "--out", files=OUTPUT_FILES, dirs=OUTPUT_DIRS)
+    out = check_dir(args.out, "--out", files=OUTPUT_FILES, dirs=OUTPUT_DIRS)
+    if (out / "plots").is_dir():  # a plot's name taken by a folder: found now, not after the rollouts
+        from .plots import FIGURES
+
+        check_dir(out / "plots", "--out", files=[f"{name}.png" for name in FIGURES])
     devices = jax.devices()
     if getattr(args, "devices", None):
         devices = devices[: args.devices]
