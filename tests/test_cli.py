@@ -16,7 +16,8 @@ def test_simulate_writes_run_file(tmp_path):
     assert (
         main(["simulate", str(scenario), "--out", str(tmp_path / "run.npz"), "--plots", str(tmp_path / "plots")]) == 0
     )
-    run = np.load(tmp_path / "run.npz")
+    with np.load(tmp_path / "run.npz") as f:  # closed here: an open NpzFile warns when collected
+        run = dict(f)
     T = 61
     shapes = {
         "t": (T,),
@@ -41,7 +42,8 @@ def test_simulate_diverged_run_is_truncated(tmp_path, capsys):
     scenario.write_text("[controller]\nK_init = [[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]\n[simulation]\nt1 = 5.0\n")
     assert main(["simulate", str(scenario), "--out", str(tmp_path / "run.npz")]) == 3
     assert "status diverged" in capsys.readouterr().out
-    run = np.load(tmp_path / "run.npz")
+    with np.load(tmp_path / "run.npz") as f:
+        run = dict(f)
     assert str(run["status"]) == "diverged" and run["t"][-1] < 5.0
     assert all(np.all(np.isfinite(run[k])) for k in ("y", "u", "K", "B_hat"))
 

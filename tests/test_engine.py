@@ -181,11 +181,12 @@ def test_rows_unchanged_by_the_plant_redesign(both_engines):
     its blow-up, which amplifies rounding (2.3e-6 relative in one final |y| on an AMD
     EPYC): those rows are compared to 1e-4."""
     spec, rows = both_engines
-    golden = np.load(REPO / "tests" / "data" / "golden_rows.npz")
+    with np.load(REPO / "tests" / "data" / "golden_rows.npz") as f:  # closed: an open NpzFile warns when collected
+        golden = dict(f)
     for controller in spec.controllers:
         ours = rows["unrolled", controller]
         prefix = f"{spec.name}/{controller}/"
-        keys = {k[len(prefix) :] for k in golden.files if k.startswith(prefix)}
+        keys = {k[len(prefix) :] for k in golden if k.startswith(prefix)}
         assert keys == set(ours), keys ^ set(ours)
         fell = golden[prefix + "status"] == 1
         for key in keys:
