@@ -88,6 +88,12 @@ def _common(top: bool) -> argparse.ArgumentParser:
         help="do not use the persistent compilation cache (default: on, in $JAXADAPT_CACHE_DIR or "
         "~/.cache/jaxadapt/jax; also JAXADAPT_CACHE=0)",
     )
+    p.add_argument(
+        "--float32",
+        action="store_true",
+        default=False if top else argparse.SUPPRESS,
+        help="compute in float32 (default float64)",
+    )
     return p
 
 
@@ -113,7 +119,6 @@ def _parser() -> argparse.ArgumentParser:
         description="Adaptive observer-based output-feedback regulation, in JAX.",
         parents=[_common(True)],
     )
-    parser.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
     sub = parser.add_subparsers(dest="command", required=True)
     common = [_common(False)]
     p = sub.add_parser("simulate", help="simulate one scenario file", parents=common)

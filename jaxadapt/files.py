@@ -133,6 +133,22 @@ def _named(path, option: str) -> Path:
     return Path(path)
 
 
+def _os_errors_named(check):
+    """`check(path, option, ...)` with an OS error on the path itself (a name too long
+    for the file system) an `OutputError` naming the option."""
+
+    def checked(path, option: str = "--out", *args, **kwargs):
+        try:
+            return check(path, option, *args, **kwargs)
+        except OutputError:
+            raise
+        except OSError as e:
+            raise OutputError(f"{option}: cannot use {str(path)[:80]}... ({e.strerror or e})") from None
+
+    return checked
+
+
+@_os_errors_named
 def check_file(path, option: str = "--out", inputs=()) -> Path:
     """Refuse an output file path that is a directory, one of the command's
     `inputs`, or cannot be written."""
@@ -148,6 +164,7 @@ def check_file(path, option: str = "--out", inputs=()) -> Path:
     return path
 
 
+@_os_errors_named
 def check_dir(path, option: str = "--out", files=(), dirs=()) -> Path:
     """Refuse an output folder that is a file or cannot be written; inside it, the
     `files` it will hold must not be folders and the `dirs` must not be files."""

@@ -46,6 +46,8 @@ CASES = [
     ),
     ("--out inside a file", {"afile": "x"}, "simulate s.toml --out afile/run.npz", 2, ["--out", "afile", "is a file"]),
     ("--out not writable", {}, "simulate s.toml --out /sys/jaxadapt-test/run.npz", 2, ["--out", "cannot write"]),
+    ("--out name too long", {}, f"simulate s.toml --out {'x' * 300}.npz", 2, ["--out", "cannot use", "too long"]),
+    ("sweep --out name too long", {}, f"sweep sweep.toml --out {'x' * 300}", 2, ["--out", "cannot use", "too long"]),
     ("--plots names a file", {"p.png": "x"}, "simulate s.toml --out r.npz --plots p.png", 2, ["--plots", "is a file"]),
     (
         "--plots holds a folder named like a plot",
@@ -284,15 +286,17 @@ def test_float32_with_a_tolerance_below_its_precision_warns(tmp_path, monkeypatc
     assert not any("float32" in w for w in load(tmp_path / "s.toml").warnings)
 
 
-def test_tune_in_float32_says_it_needs_float64(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("command", ["--float32 tune tune.toml --out t", "tune tune.toml --out t --float32"])
+def test_tune_in_float32_says_it_needs_float64(command, tmp_path, monkeypatch, capsys):
     """`jaxadapt --float32 tune` cannot meet the tuning's 1e-8 check of the base design:
-    the one-line error says why, not only that the poles miss G0."""
+    the one-line error says why, not only that the poles miss G0. (`--float32` goes
+    before or after the command, like `--debug`.)"""
     import jax
 
     _setup(tmp_path, {})
     monkeypatch.chdir(tmp_path)
     try:
-        assert cli.main("--float32 tune tune.toml --out t".split()) == 2
+        assert cli.main(command.split()) == 2
     finally:
         jax.config.update("jax_enable_x64", True)
     lines = capsys.readouterr().err.strip().splitlines()
