@@ -51,10 +51,11 @@ def _reproduce(args):
     from .errors import OutputError
     from .files import check_dir
     from .reproduce import output_files, reproduce
+    from .sweep.store import MANIFEST
 
     out = check_dir(args.out, "--out", files=output_files())
-    if (out / "manifest.json").exists():  # reproduce's summary.json would replace the sweep's
-        raise OutputError(f"--out: {out} holds a sweep (manifest.json); name another folder")
+    if (out / MANIFEST).exists():  # reproduce's summary.json would replace the sweep's
+        raise OutputError(f"--out: {out} holds a sweep ({MANIFEST}); name another folder")
     summary = reproduce(args.out, progress=lambda msg: print(msg, flush=True))
     failed = [k for k, v in summary.items() if not v["settled"]]
     print(

@@ -140,10 +140,9 @@ def _os_errors_named(check):
     def checked(path, option: str = "--out", *args, **kwargs):
         try:
             return check(path, option, *args, **kwargs)
-        except OutputError:
-            raise
         except OSError as e:
-            raise OutputError(f"{option}: cannot use {str(path)[:80]}... ({e.strerror or e})") from None
+            shown = str(path) if len(str(path)) <= 80 else f"{str(path)[:77]}..."
+            raise OutputError(f"{option}: cannot use {shown} ({e.strerror or e})") from None
 
     return checked
 

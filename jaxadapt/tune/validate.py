@@ -320,8 +320,8 @@ def _budget_line(b: dict) -> str:
 
 
 def _json_ready(x):
-    """`x` with numbers as floats and the non-finite ones (a median settling time
-    where half never settle) as None: JSON has no Infinity."""
+    """`x` with numpy and jax values as Python ones and non-finite floats (a median
+    settling time where half never settle) as None: JSON has no Infinity."""
     if isinstance(x, dict):
         return {k: _json_ready(v) for k, v in x.items()}
     if isinstance(x, np.ndarray | np.generic | jax.Array):
