@@ -26,6 +26,8 @@ of a plant's file traces afresh.
 
 import contextlib
 import os
+import sys
+import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -57,7 +59,8 @@ def cache_dir() -> Path | None:
 def enable_cache(enabled: bool = True) -> Path | None:
     """Switch on JAX's persistent compilation cache (before anything compiles).
     Returns the directory, or None when it is off (`enabled=False`, `JAXADAPT_CACHE=0`)
-    or the directory cannot be created (then everything still works, uncached)."""
+    or the directory cannot be created or written to (then everything still works,
+    uncached, and stderr says so once)."""
     import jax
 
     path = cache_dir() if enabled else None
@@ -65,7 +68,14 @@ def enable_cache(enabled: bool = True) -> Path | None:
         return None
     try:
         path.mkdir(parents=True, exist_ok=True)
-    except OSError:
+        with tempfile.TemporaryFile(dir=path):  # writable? (else jax warns at every program)
+            pass
+    except OSError as e:
+        jax.config.update("jax_compilation_cache_dir", None)  # JAX_COMPILATION_CACHE_DIR's, if that was it
+        print(
+            f"jaxadapt: running without the compilation cache: cannot write to {path} ({e.strerror or e})",
+            file=sys.stderr,
+        )
         return None
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

@@ -7,6 +7,7 @@ the traceback).
 
 import argparse
 import os
+import signal
 import sys
 
 from .errors import describe
@@ -186,8 +187,10 @@ def console() -> None:
     """The `jaxadapt` command: `main`, and after an interrupt an exit that does not
     wait for work in flight in other threads (a compile: waiting delayed the exit,
     and tearing XLA down beside it aborted the process). Results are written
-    atomically, so nothing half-written is left behind."""
+    atomically, so nothing half-written is left behind. Once `main` has returned, a
+    Ctrl-C ends the process at once (jax's exit handlers would print its traceback)."""
     code = main()
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
     if code == 130:
         sys.stdout.flush()
         sys.stderr.flush()

@@ -166,6 +166,8 @@ class RandomInit(Table):
 class ScenarioFile(File):
     """A scenario file (`jaxadapt simulate`): every key is optional."""
 
+    command = "simulate"
+
     plant: Plant = Field(default_factory=dict, validate_default=True)
     observer: Observer = Field(default_factory=Observer)
     controller: Controller = Field(default_factory=Controller)

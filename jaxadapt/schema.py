@@ -12,12 +12,13 @@ An error names the field: `[section] key: message` (`config_error`).
 """
 
 import functools
+import importlib
 import json
 import math
 import re
 import types
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union, get_args, get_origin
+from typing import Annotated, Any, ClassVar, Literal, Union, get_args, get_origin
 
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Discriminator, Tag, ValidationError, WithJsonSchema
@@ -219,7 +220,33 @@ class Table(BaseModel):
 
 
 class File(Table):
-    """A TOML document (or a table of documents' sections): its fields are sections."""
+    """A TOML document (or a table of documents' sections): its fields are sections.
+
+    A document kind (`DOCUMENTS`) names the `command` that runs it; a file of another
+    kind given to it is refused as such, not by its first missing or unknown key."""
+
+    command: ClassVar[str | None] = None
+
+    @classmethod
+    def other_kind(cls, raw) -> str | None:
+        """What to say of `raw` when its sections are all another document kind's, else None."""
+        if not (cls.command and isinstance(raw, dict) and raw) or set(raw) & set(_fields(cls)):
+            return None
+        for kind, where in DOCUMENTS.items():
+            module, name = where.split(":")
+            other = getattr(importlib.import_module(module), name)
+            if other is not cls and set(raw) <= set(_fields(other)):
+                sections = ", ".join(f"[{s}]" for s in raw)
+                return f"this is a {kind} file ({sections}): run it with `jaxadapt {other.command}`"
+        return None
+
+
+#: the document kinds, each run by its model's `command` (imported only to name a file's kind)
+DOCUMENTS = {
+    "scenario": "jaxadapt.scenario:ScenarioFile",
+    "sweep": "jaxadapt.sweep.spec:SweepFile",
+    "tune": "jaxadapt.tune.config:TuneFile",
+}
 
 
 # ---------------------------------------------------------------- pydantic's errors in our words
@@ -230,7 +257,8 @@ def parse(model: type[Table], raw, kind: type[ConfigError]):
     try:
         return model.model_validate(raw)
     except ValidationError as e:
-        raise config_error(e, model, kind) from None
+        other = model.other_kind(raw) if _is(model, File) else None
+        raise (kind(other) if other else config_error(e, model, kind)) from None
 
 
 def config_error(error: ValidationError, model: type[Table], kind: type[ConfigError]) -> ConfigError:

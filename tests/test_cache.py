@@ -31,6 +31,31 @@ def test_cache_directory_and_switches(monkeypatch, tmp_path):
     assert cache.enable_cache(False) is None  # --no-cache
 
 
+@pytest.mark.skipif(not Path("/proc/self/fdinfo").is_dir(), reason="needs Linux's /proc")
+def test_a_cache_directory_that_cannot_be_written_is_not_used(monkeypatch, tmp_path, capsys):
+    """A cache path that is a file, or a folder no file can be created in (even by
+    root: /proc), runs uncached with one line on stderr, not a warning per program."""
+    before = jax.config.jax_compilation_cache_dir
+    (tmp_path / "afile").write_text("")
+    monkeypatch.delenv("JAXADAPT_CACHE", raising=False)
+    try:
+        for var, path in [
+            ("JAXADAPT_CACHE_DIR", tmp_path / "afile"),
+            ("JAXADAPT_CACHE_DIR", Path("/proc/self/fdinfo")),
+            ("JAX_COMPILATION_CACHE_DIR", Path("/proc/self/fdinfo")),
+        ]:
+            monkeypatch.setenv(var, str(path))
+            assert cache.enable_cache() is None
+            assert jax.config.jax_compilation_cache_dir is None and cache.export_dir() is None
+            err = capsys.readouterr().err
+            assert err.count("\n") == 1 and f"without the compilation cache: cannot write to {path}" in err
+            monkeypatch.delenv(var)
+        monkeypatch.setenv("JAXADAPT_CACHE_DIR", str(tmp_path / "ok"))
+        assert cache.enable_cache() == tmp_path / "ok" and capsys.readouterr().err == ""
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
 def _solve(ts, a):
     return diffrax.diffeqsolve(
         diffrax.ODETerm(lambda t, y, args: -a * y),

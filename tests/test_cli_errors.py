@@ -3,6 +3,7 @@ of `CASES`: the files it starts from, the command, the exit code and the words
 the one-line message must hold. Output paths are checked before any work."""
 
 import os
+import signal
 import subprocess
 import sys
 from argparse import Namespace
@@ -36,6 +37,26 @@ CASES = [
     ),
     ("scenario missing", {}, "simulate missing.toml --out r.npz", 2, ["missing.toml", "no such file"]),
     ("scenario not TOML", {"bad.toml": "[controller\nK0 = 1"}, "simulate bad.toml --out r.npz", 2, ["not valid TOML"]),
+    # ---- a file of another kind is named as such, not by its first missing key
+    ("tune given a sweep file", {}, "tune sweep.toml --out t", 2, ["is a sweep file", "[sweep]", "jaxadapt sweep`"]),
+    (
+        "case names that differ only in case",
+        {"cases.toml": f'[sweep]\nbase = "{FIG5}"\nn = 2\n[cases.Arm]\n[cases.arm]\n'},
+        "sweep cases.toml --out o",
+        2,
+        ["[cases.arm]", "[cases.Arm] only in case"],
+    ),
+    ("sweep given a tune file", {}, "sweep tune.toml --out o", 2, ["is a tune file", "[problem]", "jaxadapt tune`"]),
+    ("simulate given a sweep file", {}, "simulate sweep.toml --out r.npz", 2, ["is a sweep file", "jaxadapt sweep`"]),
+    ("sweep given a scenario", {}, "sweep s.toml --out o", 2, ["is a scenario file", "jaxadapt simulate`"]),
+    ("tune given a scenario", {}, "tune s.toml --out t", 2, ["is a scenario file", "[plant]", "jaxadapt simulate`"]),
+    (
+        "sections of two kinds",
+        {"mixed.toml": '[sweep]\nn = 3\n[problem]\nbase = "x"\n'},
+        "tune mixed.toml --out t",
+        2,
+        ["unknown section [sweep]"],
+    ),
     # ---- output paths, checked before any work (issue 9, 2)
     (
         "--out names a directory",
@@ -396,8 +417,6 @@ def test_interrupt_while_compiling_exits_cleanly(tmp_path):
     """Ctrl-C while a sweep's programs compile (an empty cache) ends the process at
     once with exit 130 and one line: it used to wait for the compile and then abort
     in XLA's teardown (SIGABRT, "terminate called ...")."""
-    import signal
-
     _setup(tmp_path, {})
     env = {**os.environ, "JAXADAPT_CACHE_DIR": str(tmp_path / "cache")}
     p = subprocess.Popen(
@@ -415,6 +434,18 @@ def test_interrupt_while_compiling_exits_cleanly(tmp_path):
     err = seen + p.communicate(timeout=300)[1]
     assert p.returncode == 130, err
     assert "jaxadapt: interrupted" in err and "terminate" not in err and "Traceback" not in err, err
+
+
+def test_interrupt_after_the_command_ends_the_process_without_a_traceback():
+    """A Ctrl-C once the command has finished (in the exit handlers, jax's among them)
+    ends the process by the signal; it used to print the handler's traceback."""
+    script = (
+        "import atexit, os, signal, time; from jaxadapt import cli; cli.main = lambda: 0;"
+        "atexit.register(lambda: (os.kill(os.getpid(), signal.SIGINT), time.sleep(5)));"
+        "cli.console()"
+    )
+    p = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert p.returncode == -signal.SIGINT and p.stderr == "", p.stderr
 
 
 def test_interrupted_prepare_does_not_wait_for_the_compiles(tmp_path, monkeypatch):

@@ -486,6 +486,24 @@ def test_resume_recomputes_missing_and_damaged_chunks(tmp_path, capsys):
     assert (out / "rollouts.csv").read_text() == uninterrupted
 
 
+def test_resume_refuses_a_folder_where_a_chunk_goes(tmp_path):
+    """A chunk's name taken by a folder is refused before any rollout, not found when
+    the recomputed chunk cannot be written; removing it lets the resume finish."""
+    spec = load_spec(write_sweep(tmp_path, 4))
+    out = tmp_path / "out"
+    run_sweep(spec, out, progress=False, plots=False)
+    uninterrupted = (out / "rollouts.csv").read_text()
+    chunk = out / "chunks" / "default.adaptive.00001.npz"
+    chunk.unlink()
+    chunk.mkdir()
+    with pytest.raises(ResumeError, match="default.adaptive.00001.npz is not a file"):
+        run_sweep(spec, out, resume=True, progress=False, plots=False)
+    assert (out / "rollouts.csv").read_text() == uninterrupted  # nothing touched
+    chunk.rmdir()
+    run_sweep(spec, out, resume=True, progress=False, plots=False)
+    assert (out / "rollouts.csv").read_text() == uninterrupted
+
+
 def test_unrecorded_chunk_is_not_trusted(reference, tmp_path, capsys):
     """A chunk the manifest does not know (copied in, or a sweep run without a
     manifest) is recomputed, not used."""

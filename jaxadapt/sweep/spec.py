@@ -150,6 +150,8 @@ def _some(cases):
 class SweepFile(File):
     """A sweep file (`jaxadapt sweep`): docs/sweeps.md."""
 
+    command = "sweep"
+
     sweep: SweepSection = Field(default_factory=SweepSection)
     sample: Sample = Field(default_factory=Sample)
     scenario: PartialScenario = Field(default_factory=PartialScenario)
@@ -357,6 +359,11 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
         where = f"[cases.{cname}]"
         if not _NAME.match(cname):
             raise ScenarioError(f"{where}: case names may use letters, digits, '_' and '-' only")
+        if twin := next((c.name for c in cases if c.name.casefold() == cname.casefold()), None):
+            raise ScenarioError(
+                f"{where}: differs from [cases.{twin}] only in case; their files would be one on a "
+                "case-insensitive file system (macOS, Windows)"
+            )
         case = file.cases[cname] if file.cases else CaseTable()
         swhere = "[sample]" if "sample" not in craw else f"[cases.{cname}.sample] (merged with [sample])"
         merged = _merge(_merge(base_raw, raw.get("scenario", {})), craw.get("scenario", {}))

@@ -186,6 +186,10 @@ class Store:
             for folder in ("chunks", "trajectories"):
                 remove_stale_temporaries(self.out / folder, ".*.npz.*")
             remove_stale_temporaries(self.out / "plots", ".*.png.*")  # a kill while plotting
+        paths = [self.chunk_path(c.name, controller, k) for c, controller, k, *_ in self.chunks()]
+        for path in paths + [self.trajectory_path(c.name, controller) for c, controller in self.spec.units()]:
+            if path.exists() and not path.is_file():  # it could not be written over: say so before any work
+                raise ResumeError(f"{path} is not a file, where the sweep writes one: remove it")
         missing, bad = [], []
         for case, controller, k, start, stop in self.chunks():
             path = self.chunk_path(case.name, controller, k)

@@ -185,6 +185,8 @@ class ValidateSection(Table):
 class TuneFile(File):
     """A tune file (`jaxadapt tune`): docs/tuning.md."""
 
+    command = "tune"
+
     problem: ProblemSection
     tunable: TunableSection = Field(default_factory=TunableSection)
     batch: BatchSection = Field(default_factory=BatchSection)
