@@ -101,7 +101,11 @@ def _common(top: bool) -> argparse.ArgumentParser:
 
 def _host_devices(args) -> str | None:
     """Before jax starts its backend: the host (CPU) device count. `sweep` and `tune`
-    use one device per core unless `--devices N`. Returns an error message or None."""
+    use one device per core unless `--devices N`. Returns an error message or None
+    (also for an `XLA_FLAGS` entry that is no XLA flag, which XLA would abort on)."""
+    for flag in os.environ.get("XLA_FLAGS", "").split():
+        if flag.startswith("-") and not flag.startswith("--xla_"):  # not checked: a quoted value's words
+            return f"XLA_FLAGS: {flag!r} is not an XLA flag (they read --xla_NAME=VALUE)"
     if args.command not in ("sweep", "tune"):
         return None
     cores = os.cpu_count() or 1

@@ -290,6 +290,18 @@ def test_empty_out_is_refused(command, tmp_path, monkeypatch, capsys):
     assert _snapshot(tmp_path) == before
 
 
+@pytest.mark.parametrize("command", ["simulate s.toml --out r.npz", "sweep sweep.toml --out o"])
+def test_a_flag_that_is_no_xla_flag_is_refused(command, tmp_path, monkeypatch, capsys):
+    """XLA aborts on an unknown XLA_FLAGS entry with its own log line; one that is not
+    even spelt as an XLA flag is named before jax starts, and nothing is written."""
+    _setup(tmp_path, {})
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false --foo")
+    assert cli.main(command.split()) == 2
+    assert "XLA_FLAGS: '--foo' is not an XLA flag" in capsys.readouterr().err
+    assert not (tmp_path / "r.npz").exists() and not (tmp_path / "o").exists()
+
+
 def test_float32_with_a_tolerance_below_its_precision_warns(tmp_path, monkeypatch, capsys):
     """rtol 1e-8 (the default) in float32 shrinks the steps until max_steps stops a
     run: the scenario says so (a warning, printed and kept in the summaries)."""
