@@ -13,6 +13,7 @@ from .design import spr_pair
 from .observer import AdaptiveObserver
 from .plants import AbstractPlant
 from .regulator import AdaptiveRegulator
+from .switching import SWITCHES
 
 
 class Design(eqx.Module):
@@ -35,11 +36,32 @@ class Design(eqx.Module):
     realisation: str = eqx.field(static=True, default="full")
 
     def __check_init__(self):
-        n, m = self.A.shape[-1], self.C.shape[-2]
+        if self.switch not in SWITCHES:
+            raise ValueError(f"Design.switch must be one of {SWITCHES}, got {self.switch!r}")
+        n, m = jnp.shape(self.A)[-1], jnp.shape(self.C)[-2]
         shapes = {"A": (n, n), "C": (m, n), "G0": (n, m), "A_m": (n, n), "Q": (n, n)}
         for name, shape in shapes.items():
-            if getattr(self, name).shape[-len(shape) :] != shape:
-                raise ValueError(f"Design.{name} must have shape {shape}, got {getattr(self, name).shape}")
+            if jnp.shape(getattr(self, name))[-len(shape) :] != shape:
+                raise ValueError(f"Design.{name} must have shape {shape}, got {jnp.shape(getattr(self, name))}")
+        # values, where concrete (a tuning step builds its Design from traced constants)
+        signs = {"gamma_theta": 0, "gamma_k": 0, "sigma0": 0, "K0": 1, "mu": 1}  # 1: positive, 0: >= 0
+        for name in [*shapes, *signs]:
+            value = getattr(self, name)
+            if isinstance(value, jax.core.Tracer):
+                continue
+            value = np.asarray(value)
+            if name == "mu" and np.all(np.isnan(value)):  # undefined where the SPR construction (16) fails
+                continue
+            if not (np.issubdtype(value.dtype, np.floating) or np.issubdtype(value.dtype, np.integer)):
+                raise ValueError(f"Design.{name} must be real numbers, got dtype {value.dtype}")
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"Design.{name} must be finite")
+            if name in signs and not np.all(value > 0 if signs[name] else value >= 0):
+                raise ValueError(f"Design.{name} must be {'positive' if signs[name] else 'non-negative'}, got {value}")
+        if not isinstance(self.Q, jax.core.Tracer) and np.ndim(self.Q) == 2:
+            Q = np.asarray(self.Q)
+            if not (np.allclose(Q, Q.T, rtol=1e-12, atol=0) and np.all(np.linalg.eigvalsh(Q) > 0)):
+                raise ValueError("Design.Q must be symmetric positive definite")
         for name in ("A0", "A_m"):
             parts = (self.A, self.G0, self.C) if name == "A0" else (self.A_m,)
             if any(isinstance(x, jax.core.Tracer) for x in parts):
@@ -61,7 +83,11 @@ class Initial(NamedTuple):
 
 
 def make_loop(plant: AbstractPlant, design: Design) -> ClosedLoop:
+    """The closed loop of `plant` under `design`; their sizes (n, m) must agree."""
     d = design
+    n, m = jnp.shape(d.A)[-1], jnp.shape(d.C)[-2]
+    if plant.size is not None and tuple(plant.size) != (n, m):
+        raise ValueError(f"make_loop: {type(plant).__name__} has (n, m) = {tuple(plant.size)}, the design {(n, m)}")
     return ClosedLoop(
         plant,
         AdaptiveObserver(d.A, d.C, d.G0, d.gamma_theta, realisation=d.realisation),

@@ -49,6 +49,8 @@ class AdaptiveObserver(eqx.Module):
     def init(self, x_hat, B_hat, G_hat, dtype=None) -> ObserverState:
         """The initial state (in x_hat's dtype unless `dtype` is given); X(0) = 0, as (8) requires."""
         x_hat = jnp.asarray(x_hat, dtype)
+        if not jnp.issubdtype(x_hat.dtype, jnp.inexact):  # integers would truncate every state
+            x_hat = x_hat.astype(float)
         dtype = x_hat.dtype
         m = jnp.shape(B_hat)[1]
         return ObserverState(

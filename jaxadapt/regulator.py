@@ -58,6 +58,8 @@ class AdaptiveRegulator(eqx.Module):
     def init(self, K, dtype=None) -> RegulatorState:
         """The initial state (in K's dtype unless `dtype` is given); Y(0) = 0, as (15) requires."""
         K = jnp.asarray(K, dtype)
+        if not jnp.issubdtype(K.dtype, jnp.inexact):
+            K = K.astype(float)
         return RegulatorState(K, self.filters.init(K.shape[1], K.dtype))
 
     def derivatives(

@@ -393,6 +393,18 @@ def from_dict(raw: dict) -> Scenario:
     initial = Initial(*map(jnp.asarray, (plant_state, x_hat, estimates["B_hat_init"], estimates["G_hat_init"], K)))
     if "random_init" in file.model_fields_set:
         initial = perturb_estimates(jax.random.PRNGKey(r.seed), initial, r.spread_B_hat, r.spread_G_hat, r.spread_K)
+    y0 = float(np.max(np.abs(np.asarray(plant.output(jnp.asarray(plant_state))))))
+    if not y0 <= y_max:
+        raise ScenarioError(
+            f"[plant] {cls.start}: the initial |y| = {y0:g}{' ' + cls.output_unit if cls.output_unit else ''} is beyond "
+            f"[simulation] y_max = {y_max:g}: the run would stop as diverged at t = 0"
+        )
+    x0 = max(float(np.max(np.abs(np.asarray(x)))) for x in initial)
+    if not x0 <= s.state_max:
+        raise ScenarioError(
+            f"[simulation] state_max: {s.state_max:g} is below the initial state's largest entry {x0:g}: "
+            "the run would stop as diverged at t = 0"
+        )
     integrator = Integrator(
         solver=s.solver,
         rtol=s.rtol,

@@ -34,9 +34,10 @@ class Status(enum.IntEnum):
     @classmethod
     def _missing_(cls, value):
         try:  # a 0-d numpy or jax array
-            return cls(int(value))
+            code = int(value)
         except (TypeError, ValueError):
             return None
+        return cls._value2member_map_.get(code) if code == value else None  # 7, 1.5: a ValueError
 
 
 class RK4(diffrax.AbstractERK):
@@ -92,8 +93,12 @@ class Integrator(eqx.Module):
                 raise ValueError(f"{name} must be positive and finite, got {getattr(self, name)}")
         if self.dt is not None and not (self.dt > 0 and np.isfinite(self.dt)):
             raise ValueError(f"dt must be positive and finite, got {self.dt}")
+        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, (int, np.integer)):
+            raise ValueError(f"max_steps must be an integer, got {self.max_steps!r}")
         if self.max_steps <= 0:
             raise ValueError(f"max_steps must be positive, got {self.max_steps}")
+        if not isinstance(self.checkpoint, (bool, np.bool_)):
+            raise ValueError(f"checkpoint must be True or False, got {self.checkpoint!r}")
 
 
 class Rollout(eqx.Module):
@@ -205,7 +210,10 @@ def simulate(
     raises at run time (forward mode: NaN tangents). See docs/tuning.md,
     "Reverse mode and terminating events".
     """
+    if not isinstance(integrator, Integrator):
+        raise TypeError(f"integrator must be a jaxadapt.Integrator, got {type(integrator).__name__}")
     ts = jnp.asarray(ts)
+    check_save_times(ts)
     fixed = integrator.dt is not None
     controller = (
         diffrax.ConstantStepSize() if fixed else diffrax.PIDController(rtol=integrator.rtol, atol=integrator.atol)
@@ -249,6 +257,20 @@ def simulate(
         lambda x: jnp.where(valid.reshape((-1,) + (1,) * (x.ndim - 1)), x[:-1], 0.0), sol.ys
     )
     return Rollout(ts, states, valid, final, t_final, status, sol.stats["num_steps"])
+
+
+def check_save_times(ts) -> None:
+    """A save grid must be a finite, strictly increasing 1-D array (checked where it is
+    concrete: inside `jit` it is the caller's)."""
+    if isinstance(ts, jax.core.Tracer):
+        return
+    ts = np.asarray(ts)
+    if ts.ndim != 1 or ts.shape[0] < 1:
+        raise ValueError(f"ts must be a 1-D array of save times, got shape {ts.shape}")
+    if not np.all(np.isfinite(ts)):
+        raise ValueError("ts must be finite")
+    if np.any(np.diff(ts) <= 0):
+        raise ValueError("ts must increase strictly")
 
 
 def save_times(t1: float, save_dt: float, t0: float = 0.0) -> np.ndarray:

@@ -46,6 +46,13 @@ CASES = [
         2,
         ["[cases.arm]", "[cases.Arm] only in case"],
     ),
+    (
+        "a sweep's fixed step longer than its save interval",
+        {"dt.toml": SWEEP + 'solver = "rk4"\ndt = 0.1\nsave_dt = 0.05\n'},
+        "sweep dt.toml --out o",
+        2,
+        ["[simulation] dt (case default)", "longer than the save interval", "--engine diffrax"],
+    ),
     ("sweep given a tune file", {}, "sweep tune.toml --out o", 2, ["is a tune file", "[problem]", "jaxadapt tune`"]),
     ("simulate given a sweep file", {}, "simulate sweep.toml --out r.npz", 2, ["is a sweep file", "jaxadapt sweep`"]),
     ("sweep given a scenario", {}, "sweep s.toml --out o", 2, ["is a scenario file", "jaxadapt simulate`"]),

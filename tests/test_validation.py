@@ -3,6 +3,7 @@
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -41,6 +42,8 @@ BAD = [
     ({"simulation": {"rtol": float("nan")}}, r"\[simulation\] rtol"),
     ({"simulation": {"solver": "rk4"}}, r"\[simulation\] dt"),
     ({"simulation": {"max_steps": 10.5}}, r"\[simulation\] max_steps"),
+    ({"plant": {"q0": [45.0, -45.0]}}, r"\[plant\] q0: the initial \|y\| = 45 rad is beyond \[simulation\] y_max"),
+    ({"simulation": {"state_max": 10.0}}, r"\[simulation\] state_max: 10 is below the initial state"),
     ({"random_init": {"spread_K": -0.1}}, r"\[random_init\] spread_K"),
     ({"random_init": {"seed": 1.5}}, r"\[random_init\] seed"),
 ]
@@ -126,3 +129,56 @@ def test_public_constructors_validate():
         Design(**{**fields, "A_m": jnp.eye(4)})
     with pytest.raises(ValueError, match="Design.G0"):
         Design(**{**fields, "G0": jnp.zeros((4, 3))})
+
+
+def test_public_functions_refuse_bad_values_by_name():
+    """What the file loader refuses is refused by the Python constructors too, where
+    the values are concrete (a tuning step builds its Design from traced constants)."""
+    from jaxadapt import Design, Status, ThreeLinkArm, TwoLinkArm
+
+    sc = paper_scenario()
+    d = sc.design
+    fields = {f: getattr(d, f) for f in d.__dataclass_fields__}
+    for change, match in [
+        ({"A": d.A.at[0, 0].set(jnp.nan)}, "Design.A must be finite"),
+        ({"Q": -jnp.eye(4)}, "Design.Q must be symmetric positive definite"),
+        ({"Q": jnp.eye(4).at[0, 1].set(0.5)}, "Design.Q must be symmetric"),
+        ({"mu": jnp.asarray(-1.0)}, "Design.mu must be positive"),
+        ({"K0": jnp.asarray(0.0)}, "Design.K0 must be positive"),
+        ({"gamma_theta": jnp.asarray(-1.0)}, "Design.gamma_theta must be non-negative"),
+        ({"sigma0": jnp.asarray(jnp.inf)}, "Design.sigma0 must be finite"),
+        ({"switch": "soft"}, "Design.switch must be one of"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            Design(**{**fields, **change})
+    with pytest.raises(ValueError, match=r"ThreeLinkArm has \(n, m\) = \(6, 3\), the design \(4, 2\)"):
+        make_loop(ThreeLinkArm(), d)
+    with pytest.raises(ValueError, match="TwoLinkArm.M1 must be real numbers"):
+        TwoLinkArm(M1=1 + 1j)
+    for kwargs, match in [
+        ({"max_steps": 10.5}, "max_steps must be an integer"),
+        ({"max_steps": True}, "max_steps must be an integer"),
+        ({"checkpoint": "yes"}, "checkpoint must be True or False"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            Integrator(**kwargs)
+    loop = make_loop(sc.plant, d)
+    s0 = initial_state(loop, sc.initial)
+    for ts, match in [
+        (jnp.linspace(1.0, 0.0, 11), "ts must increase strictly"),
+        (jnp.array([0.0, jnp.nan, 1.0]), "ts must be finite"),
+        (jnp.zeros((2, 3)), "1-D"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            simulate(loop, s0, ts, sc.integrator)
+    with pytest.raises(TypeError, match="integrator must be a jaxadapt.Integrator"):
+        simulate(loop, s0, jnp.linspace(0.0, 1.0, 3), None)
+    for bad in (7, -1, 1.5, "ok"):
+        with pytest.raises(ValueError, match="is not a valid Status"):
+            Status(bad)
+    # integer initial estimates are promoted, not a state truncated to integers
+    ints = initial_state(
+        loop, sc.initial._replace(x_hat=[0, 0, 0, 0], K=np.round(np.asarray(sc.initial.K)).astype(int))
+    )
+    assert all(jnp.issubdtype(x.dtype, jnp.floating) for x in jax.tree_util.tree_leaves(ints))
+    assert ints.plant.dtype == s0.plant.dtype and np.array_equal(ints.plant, s0.plant)

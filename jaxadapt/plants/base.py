@@ -76,6 +76,8 @@ class AbstractPlant(eqx.Module):
             if isinstance(value, jax.core.Tracer):  # traced values are checked upstream
                 continue
             value = np.asarray(value)  # numpy: a check at construction compiles nothing
+            if np.iscomplexobj(value) or not np.issubdtype(value.dtype, np.number):
+                raise ValueError(f"{type(self).__name__}.{f.name} must be real numbers, got {value!r}")
             if not np.all(np.isfinite(value)) or (f.positive and not np.all(value > 0)):
                 wanted = "positive and finite" if f.positive else "finite"
                 raise ValueError(f"{type(self).__name__}.{f.name} must be {wanted}, got {value}")

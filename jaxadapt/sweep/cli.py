@@ -12,7 +12,7 @@ def main(args) -> int:
     from ..files import check_dir
     from .report import headline
     from .runner import run_sweep
-    from .spec import check_sweep_memory, load_spec
+    from .spec import check_engine, check_sweep_memory, load_spec
     from .store import OUTPUT_DIRS, OUTPUT_FILES
 
     spec = load_spec(args.file)
@@ -26,6 +26,7 @@ def main(args) -> int:
     devices = jax.devices()
     if getattr(args, "devices", None):
         devices = devices[: args.devices]
+    check_engine(spec)
     check_sweep_memory(spec, len(devices))
     for case in spec.cases:
         for w in case.scenario.warnings:

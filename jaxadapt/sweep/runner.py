@@ -45,7 +45,7 @@ from ..scenario import Scenario
 from ..simulate import Integrator, save_times, simulate
 from ..unroll import _Constants
 from .samplers import draw_batch
-from .spec import CONTROLLERS, Case, SweepSpec, controller_design
+from .spec import CONTROLLERS, Case, SweepSpec, check_engine, controller_design
 from .store import DEVIATIONS
 
 AXIS = "samples"
@@ -392,6 +392,7 @@ def run_sweep(
     from . import report
     from .store import Store
 
+    check_engine(spec)
     writer = jax.process_index() == 0
     store = Store(out, spec, resume=resume, writer=writer)
     runner = Runner(spec, devices)

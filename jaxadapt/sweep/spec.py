@@ -407,6 +407,22 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
     return spec
 
 
+def check_engine(spec: SweepSpec) -> None:
+    """Refuse a fixed step longer than a case's save interval on the streaming engine,
+    which folds at most one saved time into each step (`jaxadapt.engine.simulate_batch`).
+    Checked once the engine is final (`run_sweep`, the command line's `--engine`)."""
+    if spec.engine == "diffrax":
+        return
+    for case in spec.cases:
+        dt, ts = case.scenario.integrator.dt, np.asarray(case.scenario.ts)
+        if dt is not None and ts.shape[0] > 1 and dt > float(np.min(np.diff(ts))) * (1 + 1e-9):
+            raise SweepFileError(
+                f"[simulation] dt (case {case.name}): {dt:g} s is longer than the save interval "
+                f"{float(np.min(np.diff(ts))):g} s, and the sweep's engine folds at most one saved time "
+                "into a step; use dt <= save_dt, or --engine diffrax"
+            )
+
+
 #: copies of a queued rollout's state and row the streaming engine holds (its inputs,
 #: the queue, the outputs, the host copy: a sweep with lanes = 100,000 on 2 devices peaked
 #: at 18.6 GB, 3.5 copies)
