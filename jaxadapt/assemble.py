@@ -102,6 +102,9 @@ def initial_state(loop: ClosedLoop, init: Initial) -> ClosedLoopState:
 def perturb_estimates(key, init: Initial, spread_B_hat=0.0, spread_G_hat=0.0, spread_K=0.0) -> Initial:
     """Random initial estimates around `init`: each entry x -> x (1 + r N(0, 1)),
     independently, with spread r per matrix. Structural zeros stay zero."""
+    for name, r in (("spread_B_hat", spread_B_hat), ("spread_G_hat", spread_G_hat), ("spread_K", spread_K)):
+        if not isinstance(r, jax.core.Tracer) and not (np.isfinite(r) and r >= 0):
+            raise ValueError(f"perturb_estimates: {name} must be non-negative and finite, got {r}")
     kB, kG, kK = jax.random.split(key, 3)
 
     def scale(k, x, r):

@@ -3,7 +3,9 @@
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._types import Array, Float
 from .observer import AdaptiveObserver, ObserverState
@@ -28,6 +30,17 @@ class Multisine(eqx.Module):
     frequencies: Float[Array, " k"] = eqx.field(converter=jnp.asarray)
     phases: Float[Array, " k"] = eqx.field(converter=jnp.asarray)
 
+    def __check_init__(self):
+        a, w, phi = (jnp.shape(x) for x in (self.amplitudes, self.frequencies, self.phases))
+        if len(a) != 2 or w != a[1:] or phi != a[1:]:
+            raise ValueError(
+                f"Multisine: amplitudes (m, k), frequencies (k,) and phases (k,), got shapes {a}, {w} and {phi}"
+            )
+        for name in ("amplitudes", "frequencies", "phases"):
+            x = getattr(self, name)
+            if not isinstance(x, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(x))):
+                raise ValueError(f"Multisine.{name} must be finite")
+
     def __call__(self, t) -> Float[Array, " m"]:
         return self.amplitudes @ jnp.sin(self.frequencies * t + self.phases)
 
@@ -42,6 +55,13 @@ class ClosedLoop(eqx.Module):
     observer: AdaptiveObserver
     regulator: AdaptiveRegulator
     excitation: Multisine | None = None
+
+    def __check_init__(self):
+        m = jnp.shape(self.observer.C)[-2]
+        if self.excitation is not None and jnp.shape(self.excitation.amplitudes)[0] != m:
+            raise ValueError(
+                f"excitation: amplitudes must have m = {m} rows, got {jnp.shape(self.excitation.amplitudes)}"
+            )
 
     def init(self, plant_state, x_hat, B_hat, G_hat, K) -> ClosedLoopState:
         """The initial state, in x_hat's dtype; every filter starts at zero, as (8) and (15) require."""

@@ -47,8 +47,29 @@ def place_observer_poles(A: Float[Array, "n n"], C: Float[Array, "m n"], poles) 
     """
     starts = _blocks(C)  # C's structure must be concrete (it is the designer's choice), A and poles may be traced
     n = np.shape(A)[0]
+    if np.shape(A) != (n, n) or np.shape(C)[-1:] != (n,):
+        raise ValueError(f"A must be square and C have as many columns: got {np.shape(A)} and {np.shape(C)}")
     if np.shape(poles) != (n,):
         raise ValueError(f"poles must have {n} entries, got shape {np.shape(poles)}")
+    bounds = list(zip(starts, starts[1:] + [n]))
+    if not isinstance(poles, jax.core.Tracer):
+        p = np.asarray(poles)
+        if not np.all(np.isfinite(p)):
+            raise ValueError(f"poles must be finite, got {p}")
+        for i, (a, b) in enumerate(bounds):
+            if np.max(np.abs(np.poly(p[a:b]).imag)) > 1e-12 * np.max(np.abs(np.poly(p[a:b]))):
+                raise ValueError(
+                    f"poles {p[a:b]} of output {i + 1}'s block: complex poles must come in conjugate pairs "
+                    "within one output's block"
+                )
+    if not isinstance(A, jax.core.Tracer):
+        for i, (a, b) in enumerate(bounds):
+            Ab = np.asarray(A)[a:b, a:b]
+            obs = np.stack([np.linalg.matrix_power(Ab, j)[0] for j in range(b - a)])
+            if np.linalg.matrix_rank(obs) < b - a:
+                raise ValueError(
+                    f"(A, C): output {i + 1}'s block of A is not observable from it; no G0 places its poles"
+                )
     return _ackermann(A, poles, tuple(starts + [n]))
 
 

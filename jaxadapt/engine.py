@@ -244,8 +244,18 @@ def simulate_batch(
     **Returns:** a `BatchRollout` (leading batch axis).
     """
     integrator = Integrator() if integrator is None else integrator
+    if not (np.isfinite(t0) and np.isfinite(t1) and t1 > t0):
+        raise ValueError(f"simulate_batch: t1 must be finite and after t0, got t0 = {t0}, t1 = {t1}")
+    if lanes is not None and not (isinstance(lanes, (int, np.integer)) and lanes > 0):
+        raise ValueError(f"simulate_batch: lanes must be a positive integer, got {lanes!r}")
+    if reducer is not None and ts is None:
+        raise ValueError("simulate_batch: a reducer needs its save grid ts")
     leaves0 = jax.tree_util.tree_leaves(state0)
+    if not leaves0 or any(jnp.ndim(x) < 1 for x in leaves0) or len({jnp.shape(x)[0] for x in leaves0}) > 1:
+        raise ValueError("simulate_batch: state0 must be a batch (a leading batch axis on every leaf)")
     n = leaves0[0].shape[0]
+    if count is not None and not isinstance(count, jax.core.Tracer) and not 0 <= int(count) <= n:
+        raise ValueError(f"simulate_batch: count must be in [0, {n}], got {count}")
     L = n if lanes is None else min(int(lanes), n)
     dtype = leaves0[0].dtype
     split = _Split(loop, reducer, loop_axes)

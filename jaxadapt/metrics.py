@@ -241,6 +241,11 @@ def summarise_trace(ts, trace: Trace, valid, final: Trace, status, t_final, num_
 def summarise(loop: ClosedLoop, design: Design, rollout: Rollout, truth=None) -> Summary:
     """`summarise_trace` of a rollout that saved whole states. A rollout solved with
     `saveat_fn=trace_fn(loop, design)` goes to `summarise_trace` directly."""
+    if not isinstance(rollout.states, ClosedLoopState):
+        raise TypeError(
+            f"summarise: the rollout saved {type(rollout.states).__name__}, not whole states; "
+            "give a saveat_fn=trace_fn(...) rollout to summarise_trace"
+        )
     f = trace_fn(loop, design)
     trace = jax.vmap(f)(rollout.ts, rollout.states)
     r = rollout

@@ -42,7 +42,9 @@ def _declared(cls) -> tuple:
 
 
 def _plant_type(f) -> Any:
-    return array(*f.shape.split(), positive=f.positive) if f.shape else number(positive=f.positive)
+    if not f.shape:
+        return number(positive=f.positive)
+    return array(*f.shape.split(), positive=f.positive, angles=f.unit == "rad")  # q0 = ["pi/4", "-pi/4"]
 
 
 class PlantTable(Table):

@@ -96,8 +96,18 @@ def _numeric(value) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool)
 
 
-def _array(value, shape: str, positive=False) -> np.ndarray:
-    """A finite float array; `shape` names its sizes for the message (the loader checks them)."""
+def _angles(value):
+    """`value` with its strings read as angles (`_angle`), at any depth of nesting."""
+    if isinstance(value, str):
+        return _angle(value)
+    return [_angles(v) for v in value] if isinstance(value, list) else value
+
+
+def _array(value, shape: str, positive=False, angles=False) -> np.ndarray:
+    """A finite float array; `shape` names its sizes for the message (the loader checks them).
+    With `angles`, entries may be strings such as "pi/4" (`Angle`)."""
+    if angles:
+        value = _angles(value)
     if not _numeric(value):
         fail(f"expected a numeric array of shape {shape}, got {value!r}")
     try:
@@ -113,14 +123,17 @@ def _array(value, shape: str, positive=False) -> np.ndarray:
     return arr
 
 
-def array(*sizes: str, positive=False) -> Any:
+def array(*sizes: str, positive=False, angles=False) -> Any:
     """The type of an array field (np.ndarray) of rank len(sizes), e.g. array("n", "m"); the
-    sizes (the observer's n and m) are known only once the file's [observer] is read."""
+    sizes (the observer's n and m) are known only once the file's [observer] is read.
+    `angles`: its entries may also be written as "pi/4" and the like."""
     shape = f"({', '.join(sizes)}{',' if len(sizes) == 1 else ''})"
     json_schema = {"type": "number", "exclusiveMinimum": 0, "maximum": MAX_MAGNITUDE} if positive else _NUMBER
+    if angles:
+        json_schema = {"anyOf": [json_schema, {"type": "string", "pattern": _ANGLE.pattern}]}
     for _ in sizes:
         json_schema = {"type": "array", "items": json_schema}
-    return _checked(functools.partial(_array, shape=shape, positive=positive), json_schema)
+    return _checked(functools.partial(_array, shape=shape, positive=positive, angles=angles), json_schema)
 
 
 def choice(*options) -> Any:

@@ -182,3 +182,64 @@ def test_public_functions_refuse_bad_values_by_name():
     )
     assert all(jnp.issubdtype(x.dtype, jnp.floating) for x in jax.tree_util.tree_leaves(ints))
     assert ints.plant.dtype == s0.plant.dtype and np.array_equal(ints.plant, s0.plant)
+
+
+def test_angles_of_a_scenario_may_be_written_with_pi():
+    """[plant] q0 reads "pi/4" as sweep files do; an angle's rate (rad/s) does not."""
+    a, b = from_dict({"plant": {"q0": ["pi/4", "-pi/4"]}}), from_dict({"plant": {"q0": [np.pi / 4, -np.pi / 4]}})
+    assert np.array_equal(a.initial.plant, b.initial.plant)
+    with pytest.raises(ScenarioError, match=r"\[plant\] q0: cannot read 'pi/x' as an angle"):
+        from_dict({"plant": {"q0": ["pi/x", 0.0]}})
+    with pytest.raises(ScenarioError, match=r"\[plant\] qdot0"):
+        from_dict({"plant": {"qdot0": ["pi", 0.0]}})
+
+
+def test_design_helpers_and_the_engine_refuse_what_they_cannot_use():
+    from jaxadapt import Multisine, perturb_estimates, place_observer_poles
+    from jaxadapt.engine import simulate_batch
+
+    sc = paper_scenario()
+    A, C = sc.design.A, sc.design.C
+    G0 = place_observer_poles(A, C, [-3 + 1j, -3 - 1j, -5.0, -6.0])  # a conjugate pair in one block is placed
+    np.testing.assert_allclose(
+        np.sort_complex(np.linalg.eigvals(A + G0 @ C)), np.sort_complex([-3 + 1j, -3 - 1j, -6, -5]), atol=1e-9
+    )
+    for args, match in [
+        ((A, C, [-3 + 1j, -4.0, -5.0, -6.0]), "conjugate pairs"),
+        ((A, C, [np.nan, -4.0, -5.0, -6.0]), "poles must be finite"),
+        ((jnp.zeros((4, 4)), C, [-3.0, -4.0, -5.0, -6.0]), "not observable"),
+        ((jnp.zeros((3, 3)), C, [-3.0, -4.0, -5.0]), "A must be square and C have as many columns"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            place_observer_poles(*args)
+    with pytest.raises(ValueError, match=r"Multisine: amplitudes \(m, k\)"):
+        Multisine(jnp.ones((2, 3)), jnp.ones(2), jnp.ones(3))
+    with pytest.raises(ValueError, match="Multisine.phases must be finite"):
+        Multisine(jnp.ones((2, 3)), jnp.ones(3), jnp.full(3, jnp.inf))
+    with pytest.raises(ValueError, match="spread_K must be non-negative"):
+        perturb_estimates(jax.random.PRNGKey(0), sc.initial, spread_K=-1.0)
+    loop = make_loop(sc.plant, sc.design)
+    batch = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), initial_state(loop, sc.initial))
+    for kwargs, match in [
+        ({"t1": -0.2}, "t1 must be finite and after t0"),
+        ({"t1": float("nan")}, "t1 must be finite"),
+        ({"t1": 1.0, "lanes": 0}, "lanes must be a positive integer"),
+        ({"t1": 1.0, "count": -1}, r"count must be in \[0, 2\]"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            simulate_batch(loop, batch, integrator=sc.integrator, loop_axes=None, **kwargs)
+    with pytest.raises(ValueError, match="state0 must be a batch"):
+        simulate_batch(loop, initial_state(loop, sc.initial), 1.0, sc.integrator, loop_axes=None)
+
+
+def test_linear_plant_and_summarise_say_what_they_take():
+    from jaxadapt import LinearPlant, Rollout, summarise
+
+    with pytest.raises(ValueError, match="A and C must be matrices"):
+        LinearPlant(1.0, 1.0, 1.0, 1.0)
+    sc = paper_scenario()
+    loop = make_loop(sc.plant, sc.design)
+    ts = jnp.linspace(0.0, 1.0, 3)
+    traced = Rollout(ts, {"y": jnp.zeros((3, 2))}, ts >= 0, None, ts[-1], jnp.asarray(0), jnp.asarray(1))
+    with pytest.raises(TypeError, match="give a saveat_fn=trace_fn.* rollout to summarise_trace"):
+        summarise(loop, sc.design, traced)

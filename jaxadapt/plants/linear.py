@@ -31,6 +31,10 @@ class LinearPlant(AbstractPlant):
     coordinate: ClassVar[str] = "x"
 
     def __check_init__(self):
+        if jnp.ndim(self.A) != 2 or jnp.ndim(self.C) != 2:
+            raise ValueError(
+                f"LinearPlant: A and C must be matrices, got shapes {jnp.shape(self.A)}, {jnp.shape(self.C)}"
+            )
         n, m = self.A.shape[0], self.C.shape[0]
         for name, shape in (("A", (n, n)), ("C", (m, n)), ("G", (n, m)), ("B", (n, m))):
             if getattr(self, name).shape != shape:
