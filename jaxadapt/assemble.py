@@ -38,11 +38,11 @@ class Design(eqx.Module):
     def __check_init__(self):
         if self.switch not in SWITCHES:
             raise ValueError(f"Design.switch must be one of {SWITCHES}, got {self.switch!r}")
-        n, m = jnp.shape(self.A)[-1], jnp.shape(self.C)[-2]
+        n, m = np.shape(self.A)[-1], np.shape(self.C)[-2]
         shapes = {"A": (n, n), "C": (m, n), "G0": (n, m), "A_m": (n, n), "Q": (n, n)}
         for name, shape in shapes.items():
-            if jnp.shape(getattr(self, name))[-len(shape) :] != shape:
-                raise ValueError(f"Design.{name} must have shape {shape}, got {jnp.shape(getattr(self, name))}")
+            if np.shape(getattr(self, name))[-len(shape) :] != shape:
+                raise ValueError(f"Design.{name} must have shape {shape}, got {np.shape(getattr(self, name))}")
         # values, where concrete (a tuning step builds its Design from traced constants)
         signs = {"gamma_theta": 0, "gamma_k": 0, "sigma0": 0, "K0": 1, "mu": 1}  # 1: positive, 0: >= 0
         for name in [*shapes, *signs]:
@@ -85,7 +85,7 @@ class Initial(NamedTuple):
 def make_loop(plant: AbstractPlant, design: Design) -> ClosedLoop:
     """The closed loop of `plant` under `design`; their sizes (n, m) must agree."""
     d = design
-    n, m = jnp.shape(d.A)[-1], jnp.shape(d.C)[-2]
+    n, m = np.shape(d.A)[-1], np.shape(d.C)[-2]
     if plant.size is not None and tuple(plant.size) != (n, m):
         raise ValueError(f"make_loop: {type(plant).__name__} has (n, m) = {tuple(plant.size)}, the design {(n, m)}")
     return ClosedLoop(

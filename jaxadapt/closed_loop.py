@@ -31,7 +31,7 @@ class Multisine(eqx.Module):
     phases: Float[Array, " k"] = eqx.field(converter=jnp.asarray)
 
     def __check_init__(self):
-        a, w, phi = (jnp.shape(x) for x in (self.amplitudes, self.frequencies, self.phases))
+        a, w, phi = (np.shape(x) for x in (self.amplitudes, self.frequencies, self.phases))
         if len(a) != 2 or w != a[1:] or phi != a[1:]:
             raise ValueError(
                 f"Multisine: amplitudes (m, k), frequencies (k,) and phases (k,), got shapes {a}, {w} and {phi}"
@@ -57,14 +57,23 @@ class ClosedLoop(eqx.Module):
     excitation: Multisine | None = None
 
     def __check_init__(self):
-        m = jnp.shape(self.observer.C)[-2]
-        if self.excitation is not None and jnp.shape(self.excitation.amplitudes)[0] != m:
+        m = np.shape(self.observer.C)[-2]
+        if self.excitation is not None and np.shape(self.excitation.amplitudes)[0] != m:
             raise ValueError(
-                f"excitation: amplitudes must have m = {m} rows, got {jnp.shape(self.excitation.amplitudes)}"
+                f"excitation: amplitudes must have m = {m} rows, got {np.shape(self.excitation.amplitudes)}"
             )
 
     def init(self, plant_state, x_hat, B_hat, G_hat, K) -> ClosedLoopState:
         """The initial state, in x_hat's dtype; every filter starts at zero, as (8) and (15) require."""
+        m, n = np.shape(self.observer.C)[-2:]
+        for name, x, shape in (
+            ("x_hat", x_hat, (n,)),
+            ("B_hat", B_hat, (n, m)),
+            ("G_hat", G_hat, (n, m)),
+            ("K", K, (m, n)),
+        ):
+            if np.shape(x) != shape:
+                raise ValueError(f"init: {name} must have shape {shape}, got {np.shape(x)}")
         observer = self.observer.init(x_hat, B_hat, G_hat)
         dtype = observer.x_hat.dtype
         return ClosedLoopState(jnp.asarray(plant_state, dtype), observer, self.regulator.init(K, dtype))

@@ -251,7 +251,7 @@ def simulate_batch(
     if reducer is not None and ts is None:
         raise ValueError("simulate_batch: a reducer needs its save grid ts")
     leaves0 = jax.tree_util.tree_leaves(state0)
-    if not leaves0 or any(jnp.ndim(x) < 1 for x in leaves0) or len({jnp.shape(x)[0] for x in leaves0}) > 1:
+    if not leaves0 or any(np.ndim(x) < 1 for x in leaves0) or len({np.shape(x)[0] for x in leaves0}) > 1:
         raise ValueError("simulate_batch: state0 must be a batch (a leading batch axis on every leaf)")
     n = leaves0[0].shape[0]
     if count is not None and not isinstance(count, jax.core.Tracer) and not 0 <= int(count) <= n:

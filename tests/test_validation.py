@@ -176,6 +176,8 @@ def test_public_functions_refuse_bad_values_by_name():
     for bad in (7, -1, 1.5, "ok"):
         with pytest.raises(ValueError, match="is not a valid Status"):
             Status(bad)
+    with pytest.raises(ValueError, match=r"init: B_hat must have shape \(4, 2\), got \(2, 4\)"):
+        initial_state(loop, sc.initial._replace(B_hat=sc.initial.B_hat.T))
     # integer initial estimates are promoted, not a state truncated to integers
     ints = initial_state(
         loop, sc.initial._replace(x_hat=[0, 0, 0, 0], K=np.round(np.asarray(sc.initial.K)).astype(int))

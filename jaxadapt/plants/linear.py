@@ -4,6 +4,7 @@ from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 
 from .._types import Array, Float
 from .base import AbstractPlant, Field
@@ -31,9 +32,9 @@ class LinearPlant(AbstractPlant):
     coordinate: ClassVar[str] = "x"
 
     def __check_init__(self):
-        if jnp.ndim(self.A) != 2 or jnp.ndim(self.C) != 2:
+        if np.ndim(self.A) != 2 or np.ndim(self.C) != 2:
             raise ValueError(
-                f"LinearPlant: A and C must be matrices, got shapes {jnp.shape(self.A)}, {jnp.shape(self.C)}"
+                f"LinearPlant: A and C must be matrices, got shapes {np.shape(self.A)}, {np.shape(self.C)}"
             )
         n, m = self.A.shape[0], self.C.shape[0]
         for name, shape in (("A", (n, n)), ("C", (m, n)), ("G", (n, m)), ("B", (n, m))):
