@@ -166,9 +166,10 @@ def spr_pair(A_m, C, Q) -> tuple[Float[Array, "n n"], Float[Array, "n m"], Scala
 
 
 def safe_sqrt(x):
-    """sqrt with a zero (not infinite) derivative at 0, so reverse mode stays finite."""
+    """sqrt with a zero (not infinite) derivative at 0, so reverse mode stays finite;
+    NaN stays NaN (a margin of a state that overflowed is not a number)."""
     pos = x > 1e-300
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), jnp.where(jnp.isnan(x), x, 0.0))
 
 
 def lambda_max_sym(S: Float[Array, "m m"]) -> Scalar:

@@ -163,12 +163,18 @@ def _settled(final, snap, complete):
     return complete & (change < SETTLED_RTOL)
 
 
+def _unbounded(x):
+    return jnp.where(jnp.isnan(x), jnp.inf, x)
+
+
 def finish(acc: Accumulator, ts, final: Trace, status, t_final, num_steps, truth=None) -> Summary:
     """The `Summary` of a rollout whose saved times up to `t_final` are folded into
     `acc`; `final` is the trace at `t_final`, `truth` = (G, B) or None.
 
     A saved time after an early stop is not data: it counts as "above the
-    tolerance" for the settling time and is left out of every other reduction."""
+    tolerance" for the settling time and is left out of every other reduction.
+    A magnitude that overflowed to NaN (a diverged state's arithmetic) is +inf, a
+    margin -inf: the row says "unbounded", never NaN."""
     T = ts.shape[0]
     complete = acc.count == T
     last_above = jnp.where(complete, acc.last_above, T - 1)
@@ -180,17 +186,18 @@ def finish(acc: Accumulator, ts, final: Trace, status, t_final, num_steps, truth
     else:
         G, B = truth
         errors = (jnp.sqrt(jnp.sum((final.B_hat - B) ** 2)), jnp.sqrt(jnp.sum((final.G_hat - G) ** 2)))
+        errors = tuple(_unbounded(e) for e in errors)
     B0, G0, K0 = acc.snapshot
     return Summary(
         status=status,
         settled=ok & jnp.isfinite(t_settle),
         settling_time=t_settle,
-        final_max_abs_y=jnp.max(jnp.abs(final.y)),
-        peak_abs_u=acc.peak_abs_u,
-        int_y2=acc.int_y2,
-        int_u2=acc.int_u2,
-        max_norm_K=acc.max_norm_K,
-        min_certificate_margin=acc.min_margin,
+        final_max_abs_y=_unbounded(jnp.max(jnp.abs(final.y))),
+        peak_abs_u=_unbounded(acc.peak_abs_u),
+        int_y2=_unbounded(acc.int_y2),
+        int_u2=_unbounded(acc.int_u2),
+        max_norm_K=_unbounded(acc.max_norm_K),
+        min_certificate_margin=-_unbounded(-acc.min_margin),
         B_hat_settled=ok & _settled(final.B_hat, B0, done),
         G_hat_settled=ok & _settled(final.G_hat, G0, done),
         K_settled=ok & _settled(final.K, K0, done),

@@ -66,10 +66,17 @@ def run(scenario: Scenario) -> Result:
     return Result(Rollout(*fields), sig, np.asarray(margin), summary)
 
 
+def _finite_rows(*trees) -> np.ndarray:
+    """Per saved time (the leading axis): whether every value there is finite."""
+    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(trees)]
+    return np.all([np.isfinite(x.reshape(x.shape[0], -1)).all(axis=1) for x in leaves], axis=0)
+
+
 def save_npz(path, result: Result, loop_matrices) -> None:
-    """RUN.npz at exactly `path`: the valid part of the trajectory (an early stop truncates it)."""
+    """RUN.npz at exactly `path`: the valid part of the trajectory (an early stop truncates
+    it, before the saved times of the stopping step that did not come out finite)."""
     r, s = result.rollout, result.signals
-    keep = np.asarray(r.valid)
+    keep = np.asarray(r.valid) & _finite_rows(r.states, s)
     data = {
         "t": np.asarray(r.ts)[keep],
         "y": s["y"][keep],

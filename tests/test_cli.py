@@ -68,3 +68,27 @@ def test_reproduce(tmp_path, capsys):
         "fig9_torques",
     ):
         assert (tmp_path / "out" / f"{fig}.png").stat().st_size > 1000
+
+
+def test_run_file_leaves_out_saved_times_that_are_not_finite(tmp_path):
+    """The stopping step's saved times can come out non-finite (an overflow, in
+    float32): RUN.npz holds the finite part up to the stop, as README says."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from jaxadapt.run import run, save_npz
+    from jaxadapt.scenario import from_dict
+
+    result = run(from_dict({"simulation": {"t1": 0.5, "save_dt": 0.1}}))
+    T = result.signals["u"].shape[0]
+    signals = {**result.signals, "u": np.where(np.arange(T)[:, None] >= T - 2, np.nan, result.signals["u"])}
+    states = jax.tree_util.tree_map(
+        lambda x: np.where(np.arange(T).reshape(-1, *[1] * (x.ndim - 1)) == T - 3, np.inf, x), result.rollout.states
+    )
+    damaged = dataclasses.replace(result, signals=signals, rollout=dataclasses.replace(result.rollout, states=states))
+    save_npz(tmp_path / "r.npz", damaged, {"A_m": jnp.eye(2)})
+    with np.load(tmp_path / "r.npz") as f:
+        assert np.allclose(f["t"], result.rollout.ts[: T - 3])
+        assert all(np.all(np.isfinite(f[k])) for k in ("y", "u", "x_hat", "plant_state"))

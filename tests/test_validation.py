@@ -245,3 +245,37 @@ def test_linear_plant_and_summarise_say_what_they_take():
     traced = Rollout(ts, {"y": jnp.zeros((3, 2))}, ts >= 0, None, ts[-1], jnp.asarray(0), jnp.asarray(1))
     with pytest.raises(TypeError, match="give a saveat_fn=trace_fn.* rollout to summarise_trace"):
         summarise(loop, sc.design, traced)
+
+
+def test_an_overflowed_row_reads_unbounded_not_nan():
+    """A state whose arithmetic overflowed gives NaN signals (float32, a long RK4 step):
+    the row's magnitudes read +inf and its margin -inf (both engines fold through
+    `metrics.finish`), a NaN margin stays NaN on its way there (it read 'held'), and
+    summary.json's certificate_held counts only rollouts that ran to the horizon."""
+    from jaxadapt.design import safe_sqrt
+    from jaxadapt.metrics import Trace, accumulate, empty, finish
+    from jaxadapt.sweep.report import unit_summary
+
+    assert np.isnan(safe_sqrt(jnp.nan)) and safe_sqrt(0.0) == 0 and jax.grad(safe_sqrt)(0.0) == 0
+    m, n = 2, 4
+    trace = Trace(
+        jnp.zeros(m), jnp.ones(m), jnp.zeros(m), 1.0, 0.5, jnp.zeros((n, m)), jnp.zeros((n, m)), jnp.zeros((m, n))
+    )
+    ts = jnp.array([0.0, 0.5])
+    acc = accumulate(empty(trace), 0.0, trace, 1)
+    nan = trace._replace(u=jnp.full(m, jnp.nan), y=jnp.array([jnp.nan, 1.0]), K_norm=jnp.nan, margin=jnp.nan)
+    acc = accumulate(acc, 0.5, nan, 1)
+    truth = (jnp.zeros((n, m)), jnp.zeros((n, m)))
+    row = finish(acc, ts, nan._replace(B_hat=jnp.full((n, m), jnp.nan)), 1, 0.5, 3, truth)._asdict()
+    for name in ("final_max_abs_y", "peak_abs_u", "int_y2", "int_u2", "max_norm_K", "final_B_error"):
+        assert row[name] == jnp.inf, name
+    assert row["min_certificate_margin"] == -jnp.inf and row["final_G_error"] == 0
+    rows = {
+        "status": np.array(["ok", "diverged", "ok"]),
+        "settled": np.array([True, False, False]),
+        "min_certificate_margin": np.array([0.1, 0.2, -0.1]),
+        **{k: np.zeros(3) for k in ("settling_time", "peak_abs_u", "int_u2", "max_norm_K", "final_B_error")},
+        "final_G_error": np.zeros(3),
+        "num_steps": np.ones(3, int),
+    }
+    assert unit_summary(rows, np.ones(3, bool))["certificate_held"] == 1

@@ -4,7 +4,8 @@ Per (case, controller): counts by status, the success rate (success = the
 rollout finished with status "ok" and max|y| stayed below 0.01 from some
 saved time to the horizon) with its 95 % Wilson score interval, quantiles of
 the settling time and of the peak torque over the successful rollouts, and how
-often Theorem 3's certificate held along the whole rollout. With both
+often Theorem 3's certificate held along a whole rollout that ran to the
+horizon (status ok: a stopped one's margin covers only its saved times). With both
 controllers, a paired comparison per case (the same samples).
 """
 
@@ -62,7 +63,7 @@ def unit_summary(rows: dict, mask) -> dict:
         "peak_abs_u": quantiles(rows["peak_abs_u"][mask][s]),
         "int_u2": quantiles(rows["int_u2"][mask][s]),
         "max_norm_K": quantiles(rows["max_norm_K"][mask][s]),
-        "certificate_held": int((rows["min_certificate_margin"][mask] > 0).sum()),
+        "certificate_held": int(((rows["min_certificate_margin"][mask] > 0) & (status == "ok")).sum()),
         "final_B_error": quantiles(rows["final_B_error"][mask][s]),
         "final_G_error": quantiles(rows["final_G_error"][mask][s]),
         "num_steps": {"mean": float(rows["num_steps"][mask].mean()), "max": int(rows["num_steps"][mask].max())}

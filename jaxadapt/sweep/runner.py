@@ -138,7 +138,10 @@ def _trajectory_program(integrator: Integrator):
     def one(plant, initial, design, ts):
         loop = make_loop(plant, design)
         r = simulate(loop, initial_state(loop, initial), ts, integrator, saveat_fn=trace_fn(loop, design))
-        return {**{k: getattr(r.states, k) for k in TRAJECTORY_KEYS}, "valid": r.valid, "status": r.status}
+        kept = {k: getattr(r.states, k) for k in TRAJECTORY_KEYS}
+        # the stopping step's saved times are not data where they did not come out finite
+        finite = jnp.all(jnp.stack([jnp.isfinite(x.reshape(x.shape[0], -1)).all(axis=1) for x in kept.values()]), 0)
+        return {**kept, "valid": r.valid & finite, "status": r.status}
 
     return jax.jit(jax.vmap(one, in_axes=(0, 0, None, None)))
 
