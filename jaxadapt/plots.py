@@ -42,7 +42,8 @@ def _panels(result, t, rows, height, width=6.0):
     cols = 1 if window is None else 2
     fig, axes = plt.subplots(rows, cols, figsize=(width * cols + 1.5, height * rows), squeeze=False)
     for ax in axes[:, -1]:
-        ax.set_xlim(t[0], t[-1])
+        if t[-1] > t[0]:  # a run stopped at its first saved time has one point
+            ax.set_xlim(t[0], t[-1])
         ax.set_title("whole run", fontsize=9, loc="left")
     if window is not None:
         for ax in axes[:, 0]:

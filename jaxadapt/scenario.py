@@ -417,6 +417,11 @@ def from_dict(raw: dict) -> Scenario:
         state_max=s.state_max,
     )
     warnings = k0_warnings(A, C, plant, A_m, c.K0, nominal if _same(plant, model) else None)
+    if s.dt is not None and s.dt > s.save_dt * (1 + 1e-9):
+        warnings += (
+            f"[simulation] dt = {s.dt:g} is longer than save_dt = {s.save_dt:g}: the divergence test runs at the "
+            "end of each step, so saved times inside the stopping step can lie beyond y_max (a sweep refuses it)",
+        )
     if s.dt is None and s.rtol < FLOAT32_RTOL and not jax.config.jax_enable_x64:
         warnings += (
             f"[simulation] rtol = {s.rtol:g} in float32 (--float32): below what float32 resolves, so steps "

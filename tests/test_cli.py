@@ -92,3 +92,14 @@ def test_run_file_leaves_out_saved_times_that_are_not_finite(tmp_path):
     with np.load(tmp_path / "r.npz") as f:
         assert np.allclose(f["t"], result.rollout.ts[: T - 3])
         assert all(np.all(np.isfinite(f[k])) for k in ("y", "u", "x_hat", "plant_state"))
+
+
+def test_plots_of_a_run_stopped_at_its_first_saved_time(tmp_path):
+    """One saved time (max_steps = 1): the plots are written, with no matplotlib
+    warning (an error under this suite's filterwarnings)."""
+    scenario = tmp_path / "s.toml"
+    scenario.write_text("[simulation]\nmax_steps = 1\nt1 = 1.0\n")
+    assert main(["simulate", str(scenario), "--out", str(tmp_path / "r.npz"), "--plots", str(tmp_path / "p")]) == 3
+    with np.load(tmp_path / "r.npz") as f:
+        assert f["t"].shape == (1,) and str(f["status"]) == "max_steps"
+    assert (tmp_path / "p" / "angles.png").stat().st_size > 1000

@@ -279,3 +279,9 @@ def test_an_overflowed_row_reads_unbounded_not_nan():
         "num_steps": np.ones(3, int),
     }
     assert unit_summary(rows, np.ones(3, bool))["certificate_held"] == 1
+
+
+def test_a_fixed_step_longer_than_the_save_interval_warns():
+    sc = from_dict({"simulation": {"solver": "rk4", "dt": 0.2, "save_dt": 0.05, "t1": 1.0}})
+    assert any("dt = 0.2 is longer than save_dt = 0.05" in w for w in sc.warnings)
+    assert not from_dict({"simulation": {"solver": "rk4", "dt": 0.05, "save_dt": 0.05, "t1": 1.0}}).warnings
