@@ -33,6 +33,7 @@ validated before anything runs; errors are `SweepFileError`s that name the field
 import copy
 import dataclasses
 import hashlib
+import itertools
 import json
 import math
 import re
@@ -290,6 +291,22 @@ def _sample_settings(sample: Sample, where: str, scenario: Scenario) -> tuple[di
             raise ScenarioError(f"{where} q0_points: empty, need at least one start")
         grid = np.stack([_vector(p, f"{where} q0_points[{i}]", d, stem) for i, p in enumerate(sample.q0_points)])
         s["q0_points"] = grid.tolist()
+    if kind == "points":
+        starts = [(f"q0_points[{i}]", p) for i, p in enumerate(grid)]
+    elif low is not None:  # a box: its corners (the output is linear in the start for the shipped plants)
+        corners = itertools.product(*zip(low, high))
+        starts = [("q0_low, q0_high", np.array(c)) for c in corners]
+    else:
+        starts = []
+    base = jnp.asarray(scenario.initial.plant)
+    y_max = scenario.integrator.y_max
+    for key, start in starts:
+        y0 = float(np.max(np.abs(np.asarray(plant.output(plant.with_start(base, jnp.asarray(start, base.dtype)))))))
+        if not y0 <= y_max:
+            raise ScenarioError(
+                f"{where} {key}: the start {np.round(start, 6).tolist()} has |y| = {y0:g}, beyond [simulation] "
+                f"y_max = {y_max:g}: its rollouts would stop as diverged at t = 0"
+            )
     params = uncertain if sample.parameters is None else sample.parameters
     if not params or any(p not in uncertain for p in params):
         raise ScenarioError(f"{where} parameters: expected a non-empty list from {uncertain}, got {params!r}")
