@@ -285,3 +285,14 @@ def test_a_fixed_step_longer_than_the_save_interval_warns():
     sc = from_dict({"simulation": {"solver": "rk4", "dt": 0.2, "save_dt": 0.05, "t1": 1.0}})
     assert any("dt = 0.2 is longer than save_dt = 0.05" in w for w in sc.warnings)
     assert not from_dict({"simulation": {"solver": "rk4", "dt": 0.05, "save_dt": 0.05, "t1": 1.0}}).warnings
+
+
+def test_observer_and_regulator_built_by_hand_need_hurwitz_filters():
+    from jaxadapt import AdaptiveObserver, AdaptiveRegulator
+
+    d = paper_scenario().design
+    with pytest.raises(ValueError, match="must be Hurwitz"):
+        AdaptiveObserver(jnp.eye(4), d.C, jnp.zeros_like(d.G0))  # A + 0 C = I
+    with pytest.raises(ValueError, match="must be Hurwitz"):
+        AdaptiveRegulator(jnp.eye(4), d.C)
+    assert AdaptiveObserver(d.A, d.C, d.G0).A0.shape == (4, 4)
