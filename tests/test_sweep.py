@@ -517,3 +517,11 @@ def test_unrecorded_chunk_is_not_trusted(reference, tmp_path, capsys):
     run_sweep(load_spec(path), out, resume=True, progress=False, plots=False)
     assert "default.frozen.00000.npz: not recorded in the manifest; recomputing it" in capsys.readouterr().err
     assert (out / "rollouts.csv").read_text() == reference
+
+
+def test_the_tuning_files_a_sweep_refuses_to_share_a_folder_with_are_tuning_s():
+    from jaxadapt.sweep.store import TUNE_FILES
+    from jaxadapt.tune import cli as tune_cli
+    from jaxadapt.tune import train
+
+    assert set(TUNE_FILES) == {train.CHECKPOINT, train.SEARCH_CHECKPOINT, tune_cli.TUNED}

@@ -108,6 +108,10 @@ def _write_json(path, data):
     atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(data, indent=2) + "\n"))
 
 
+#: what a `jaxadapt tune` folder holds (its checkpoints, its result): not a sweep's folder
+TUNE_FILES = ("checkpoint.npz", "search.pkl", "tuned.toml")
+
+
 class Store:
     """The output folder of one sweep. Refuses to mix two different sweeps."""
 
@@ -118,6 +122,9 @@ class Store:
         path = self.out / MANIFEST
         want = manifest_for(spec)
         self._verified: set[str] = set()  # chunk names known good (checked on resume, or written here)
+        tuning = [name for name in TUNE_FILES if (self.out / name).exists()]
+        if tuning and writer:
+            raise ResumeError(f"{self.out} holds a tuning run ({tuning[0]}); choose another --out")
         if path.exists() and (writer or resume):  # other processes of a multi-host run trust process 0
             if not resume:
                 raise ResumeError(

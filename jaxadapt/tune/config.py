@@ -171,7 +171,7 @@ class ValidateSection(Table):
     size: Count = 512
     seed: Seed = Field(1000, description="must differ from [batch] seed")
     t1: Positive | None = Field(None, description="default: [objective] t1")
-    switches: names(*SWITCHES, distinct=False) = ["continuous", "hard"]
+    switches: names(*SWITCHES) = ["continuous", "hard"]
     rtol: Positive = 1e-8
     atol: Positive = 1e-10
     max_steps: Steps = 100_000
@@ -331,6 +331,13 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
     per_t1 = o.t1 / o.save_dt
     if abs(per_t1 - round(per_t1)) > 1e-9 * per_t1:
         raise ScenarioError(f"[objective] t1: must be a whole number of save_dt = {o.save_dt:g}, got {o.t1:g}")
+    if v.t1 is not None and (
+        v.t1 < o.save_dt or abs(v.t1 / o.save_dt - round(v.t1 / o.save_dt)) > 1e-9 * v.t1 / o.save_dt
+    ):
+        raise ScenarioError(
+            f"[validate] t1: must be a whole number of [objective] save_dt = {o.save_dt:g} (the validation's save "
+            f"grid), got {v.t1:g}"
+        )
     if o.settle_window > 1:
         raise ScenarioError("[objective] settle_window: a fraction of the horizon, at most 1")
     objective = Objective(**o.model_dump(exclude={"t1", "save_dt"}))

@@ -194,6 +194,10 @@ def _digest(data: dict) -> str:
 def check_fresh(out, resume: bool, method: str = "adam") -> None:
     """Refuse a folder holding a checkpoint unless resuming (it would be trained over),
     and a resume from the checkpoint of the other kind of method (gradient or search)."""
+    from ..sweep.store import MANIFEST
+
+    if (Path(out) / MANIFEST).exists():
+        raise CheckpointError(f"{out} holds a sweep ({MANIFEST}); choose another --out")
     found = [name for name in (CHECKPOINT, PREVIOUS, SEARCH_CHECKPOINT, SEARCH_PREVIOUS) if (Path(out) / name).exists()]
     if found and not resume:
         raise CheckpointError(
