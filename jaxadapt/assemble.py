@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._types import Array, Float, Scalar
+from .checks import check
 from .closed_loop import ClosedLoop, ClosedLoopState
 from .design import spr_pair
 from .observer import AdaptiveObserver
@@ -43,21 +44,12 @@ class Design(eqx.Module):
         for name, shape in shapes.items():
             if np.shape(getattr(self, name))[-len(shape) :] != shape:
                 raise ValueError(f"Design.{name} must have shape {shape}, got {np.shape(getattr(self, name))}")
-        # values, where concrete (a tuning step builds its Design from traced constants)
-        signs = {"gamma_theta": 0, "gamma_k": 0, "sigma0": 0, "K0": 1, "mu": 1}  # 1: positive, 0: >= 0
-        for name in [*shapes, *signs]:
+        signs = {**dict.fromkeys(shapes), "gamma_theta": 0, "gamma_k": 0, "sigma0": 0, "K0": 1, "mu": 1}
+        for name, sign in signs.items():
             value = getattr(self, name)
-            if isinstance(value, jax.core.Tracer):
-                continue
-            value = np.asarray(value)
-            if name == "mu" and np.all(np.isnan(value)):  # undefined where the SPR construction (16) fails
-                continue
-            if not (np.issubdtype(value.dtype, np.floating) or np.issubdtype(value.dtype, np.integer)):
-                raise ValueError(f"Design.{name} must be real numbers, got dtype {value.dtype}")
-            if not np.all(np.isfinite(value)):
-                raise ValueError(f"Design.{name} must be finite")
-            if name in signs and not np.all(value > 0 if signs[name] else value >= 0):
-                raise ValueError(f"Design.{name} must be {'positive' if signs[name] else 'non-negative'}, got {value}")
+            undefined = name == "mu" and not isinstance(value, jax.core.Tracer) and np.all(np.isnan(value))
+            if not undefined:  # mu is NaN where the SPR construction (16) fails
+                check(f"Design.{name}", value, sign)
         if not isinstance(self.Q, jax.core.Tracer) and np.ndim(self.Q) == 2:
             Q = np.asarray(self.Q)
             if not (np.allclose(Q, Q.T, rtol=1e-12, atol=0) and np.all(np.linalg.eigvalsh(Q) > 0)):
@@ -103,8 +95,7 @@ def perturb_estimates(key, init: Initial, spread_B_hat=0.0, spread_G_hat=0.0, sp
     """Random initial estimates around `init`: each entry x -> x (1 + r N(0, 1)),
     independently, with spread r per matrix. Structural zeros stay zero."""
     for name, r in (("spread_B_hat", spread_B_hat), ("spread_G_hat", spread_G_hat), ("spread_K", spread_K)):
-        if not isinstance(r, jax.core.Tracer) and not (np.isfinite(r) and r >= 0):
-            raise ValueError(f"perturb_estimates: {name} must be non-negative and finite, got {r}")
+        check(f"perturb_estimates: {name}", r, 0)
     kB, kG, kK = jax.random.split(key, 3)
 
     def scale(k, x, r):

@@ -3,11 +3,11 @@
 from typing import NamedTuple
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._types import Array, Float
+from .checks import check
 from .observer import AdaptiveObserver, ObserverState
 from .plants import AbstractPlant
 from .regulator import AdaptiveRegulator, RegulatorState
@@ -37,9 +37,7 @@ class Multisine(eqx.Module):
                 f"Multisine: amplitudes (m, k), frequencies (k,) and phases (k,), got shapes {a}, {w} and {phi}"
             )
         for name in ("amplitudes", "frequencies", "phases"):
-            x = getattr(self, name)
-            if not isinstance(x, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(x))):
-                raise ValueError(f"Multisine.{name} must be finite")
+            check(f"Multisine.{name}", getattr(self, name))
 
     def __call__(self, t) -> Float[Array, " m"]:
         return self.amplitudes @ jnp.sin(self.frequencies * t + self.phases)

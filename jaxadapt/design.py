@@ -165,18 +165,6 @@ def spr_pair(A_m, C, Q) -> tuple[Float[Array, "n n"], Float[Array, "n m"], Scala
     return P, D, mu_sup
 
 
-def check_gains(owner: str, **gains) -> None:
-    """Refuse a negative (or, for K0, non-positive) adaptation constant where it is concrete."""
-    for name, value in gains.items():
-        if isinstance(value, jax.core.Tracer):
-            continue
-        value = np.asarray(value)
-        if not np.all(np.isfinite(value)) or not np.all(value > 0 if name == "K0" else value >= 0):
-            raise ValueError(
-                f"{owner}: {name} must be {'positive' if name == 'K0' else 'non-negative'} and finite, got {value}"
-            )
-
-
 def safe_sqrt(x):
     """sqrt with a zero (not infinite) derivative at 0, so reverse mode stays finite;
     NaN stays NaN (a margin of a state that overflowed is not a number)."""

@@ -6,7 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from ._types import Array, Float, Scalar
-from .design import check_gains
+from .checks import check
 from .filters import FilterBank
 
 
@@ -40,7 +40,7 @@ class AdaptiveObserver(eqx.Module):
 
     def __init__(self, A, C, G0, gamma=1.0, realisation: str = "full"):
         self.A, self.C, self.G0 = jnp.asarray(A), jnp.asarray(C), jnp.asarray(G0)
-        check_gains("AdaptiveObserver", gamma=gamma)
+        check("AdaptiveObserver.gamma", gamma, 0)
         self.gamma = jnp.asarray(gamma)
         self.filters = FilterBank(self.A + self.G0 @ self.C, realisation)
 

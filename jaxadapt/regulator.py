@@ -6,7 +6,8 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from ._types import Array, Float, Scalar
-from .design import check_gains, safe_sqrt
+from .checks import check
+from .design import safe_sqrt
 from .filters import FilterBank
 from .switching import SWITCH_RULES, SWITCHES, AbstractSwitch
 
@@ -42,7 +43,8 @@ class AdaptiveRegulator(eqx.Module):
         if switch not in SWITCHES:
             raise ValueError(f"switch must be one of {SWITCHES}, got {switch!r}")
         self.A_m, self.C = jnp.asarray(A_m), jnp.asarray(C)
-        check_gains("AdaptiveRegulator", gamma=gamma, sigma0=sigma0, K0=K0)
+        for name, value, sign in (("gamma", gamma, 0), ("sigma0", sigma0, 0), ("K0", K0, 1)):
+            check(f"AdaptiveRegulator.{name}", value, sign)
         self.gamma, self.sigma0, self.K0 = map(jnp.asarray, (gamma, sigma0, K0))
         self.switch = SWITCH_RULES[switch]()
         self.filters = FilterBank(self.A_m, realisation)

@@ -296,8 +296,8 @@ def test_observer_and_regulator_built_by_hand_need_hurwitz_filters():
     with pytest.raises(ValueError, match="must be Hurwitz"):
         AdaptiveRegulator(jnp.eye(4), d.C)
     assert AdaptiveObserver(d.A, d.C, d.G0).A0.shape == (4, 4)
-    with pytest.raises(ValueError, match="AdaptiveObserver: gamma must be non-negative"):
+    with pytest.raises(ValueError, match="AdaptiveObserver.gamma must be non-negative"):
         AdaptiveObserver(d.A, d.C, d.G0, gamma=-1.0)
     for kwargs, match in [({"sigma0": -0.1}, "sigma0 must be non-negative"), ({"K0": 0.0}, "K0 must be positive")]:
-        with pytest.raises(ValueError, match=f"AdaptiveRegulator: {match}"):
+        with pytest.raises(ValueError, match=f"AdaptiveRegulator.{match}"):
             AdaptiveRegulator(d.A_m, d.C, **kwargs)

@@ -9,11 +9,11 @@ import abc
 from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .._types import Array, Float
+from ..checks import check
 
 #: a [plant] key without a default
 REQUIRED = object()
@@ -72,15 +72,7 @@ class AbstractPlant(eqx.Module):
 
     def __check_init__(self):
         for f in self.parameters:
-            value = getattr(self, f.name)
-            if isinstance(value, jax.core.Tracer):  # traced values are checked upstream
-                continue
-            value = np.asarray(value)  # numpy: a check at construction compiles nothing
-            if np.iscomplexobj(value) or not np.issubdtype(value.dtype, np.number):
-                raise ValueError(f"{type(self).__name__}.{f.name} must be real numbers, got {value!r}")
-            if not np.all(np.isfinite(value)) or (f.positive and not np.all(value > 0)):
-                wanted = "positive and finite" if f.positive else "finite"
-                raise ValueError(f"{type(self).__name__}.{f.name} must be {wanted}, got {value}")
+            check(f"{type(self).__name__}.{f.name}", getattr(self, f.name), 1 if f.positive else None)
 
     # ---- dynamics
     @abc.abstractmethod
