@@ -14,7 +14,10 @@ first), otherwise it grows (fig5.toml's programs take about 1 MB).
 Every program is cached, however fast it compiled (`min_compile_time_secs = 0`):
 a start-up is many small programs, each of which costs more to compile than to
 load. The cache key is jax's own (the program, the jax/jaxlib version, the
-compile options and the device), so a change of code or version simply misses.
+compile options and the device), so a change of code or version simply misses;
+but a one-device program on the CPU is keyed by its device's kind, not by the
+host's topology (`_one_device_keys`), so that it loads whatever the host device
+count (`--devices`) of the process that compiled it.
 
 A sweep's engine programs and a scenario's solve are also kept traced
 (`lowered_program`: `jax.export`, in `exported/` of the same directory, the
@@ -78,6 +81,7 @@ def enable_cache(enabled: bool = True) -> Path | None:
         )
         return None
     jax.config.update("jax_compilation_cache_dir", str(path))
+    _one_device_keys()
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)  # no size floor: small programs too
     try:  # jax's size cap (least recently used out) needs the filelock package
@@ -87,6 +91,36 @@ def enable_cache(enabled: bool = True) -> Path | None:
     except ImportError:
         pass
     return path
+
+
+def _one_device_keys() -> None:
+    """Key a one-device CPU program by its device's kind instead of the host's topology.
+
+    jax hashes the topology of the program's devices into the cache key, and on the
+    CPU that holds the host device count (`--xla_force_host_platform_device_count`,
+    which `jaxadapt sweep` and `tune` set to the cores): a draw, a design computation
+    or a tuning block compiled by `jaxadapt sweep` then missed in `jaxadapt simulate`
+    (one device) or `sweep --devices 1`, and compiled again. A one-device CPU program
+    does not depend on how many host devices sit beside it (its compile options,
+    hashed as before, name its device); programs of several devices keep jax's key.
+    Where jax's internals are laid out otherwise, nothing changes."""
+    try:
+        from jax._src import cache_key
+    except ImportError:  # pragma: no cover - another jax layout
+        return
+    original = getattr(cache_key, "_hash_accelerator_config", None)
+    if original is None or getattr(original, "one_device_keys", False) or not hasattr(cache_key, "_hash_devices"):
+        return
+
+    def hash_config(hash_obj, devices) -> None:
+        flat = list(devices.flat)
+        if len(flat) == 1 and flat[0].platform == "cpu":
+            cache_key._hash_devices(hash_obj, devices)
+        else:
+            original(hash_obj, devices)
+
+    hash_config.one_device_keys = True
+    cache_key._hash_accelerator_config = hash_config
 
 
 @contextlib.contextmanager

@@ -170,3 +170,36 @@ def test_a_scenario_s_solve_is_stored_and_loads_with_identical_results(tmp_path,
     for a, b, c in zip(plain, stored, loaded, strict=True):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(b, c)
+
+
+_ONE_DEVICE = """
+import hashlib, sys, jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)
+from jaxadapt.cache import enable_cache
+enable_cache()
+f = jax.jit(lambda x: jax.lax.scan(lambda c, _: (jnp.sin(c) @ c.T / 4 + jnp.cos(c), None), x, None, length=50)[0])
+out = f(jnp.linspace(0.0, 1.0, 64).reshape(8, 8))
+print(len(jax.devices()), hashlib.sha256(np.asarray(out).tobytes()).hexdigest())
+"""
+
+
+def test_a_one_device_program_loads_whatever_the_host_device_count(tmp_path):
+    """A one-device program compiled in a process of 2 host devices (as `jaxadapt
+    sweep` makes) is loaded, not compiled again, by processes of 1 and 3 (jax's own key
+    holds the host's topology: `cache._one_device_keys`), with the same bits."""
+    import subprocess
+    import sys
+
+    def run(devices: int):
+        flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}"
+        env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": flags, cache.ENV_DIR: str(tmp_path)}
+        done = subprocess.run([sys.executable, "-c", _ONE_DEVICE], env=env, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-2000:]
+        return done.stdout.split(), sorted(p.name for p in tmp_path.iterdir())
+
+    (two, digest), files = run(2)
+    assert two == "2" and any(name.startswith("jit_") for name in files)
+    for devices in (1, 3):
+        (count, again), now = run(devices)
+        assert count == str(devices) and again == digest
+        assert now == files, f"{devices} device(s) compiled again: {sorted(set(now) - set(files))}"

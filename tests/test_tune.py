@@ -365,6 +365,7 @@ def test_gradient_is_the_same_on_one_and_two_devices(tune_file):
         "from jaxadapt.cache import enable_cache; enable_cache();"
         "from test_tune import _device_digests; print(*_device_digests(sys.argv[2]))"
     )
+    one = _device_digests(tune_file)
     run = subprocess.run(
         [sys.executable, "-c", script, str(Path(__file__).parent), str(tune_file)],
         env=env,
@@ -374,7 +375,6 @@ def test_gradient_is_the_same_on_one_and_two_devices(tune_file):
     )
     assert run.returncode == 0, run.stderr[-3000:]
     two = run.stdout.split()
-    one = _device_digests(tune_file)
     assert two[0::2] == ["2", "2"] and one[0::2] == (1, 1)  # really 2 devices, then 1
     assert two[1::2] == list(one[1::2])
 
