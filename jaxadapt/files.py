@@ -8,6 +8,7 @@ option, e.g. `--out: /tmp/x is a directory, not a file`.
 
 import hashlib
 import io
+import json
 import os
 import sys
 import tempfile
@@ -87,6 +88,12 @@ def sha256_file(path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def table_sha256(raw: dict) -> str:
+    """sha256 of a parsed TOML table: what a file says, not how it is written (its
+    comments, layout and key order), so that a resume survives an edit of a comment."""
+    return hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest()
 
 
 def remove_stale_temporaries(folder, pattern: str) -> list[Path]:

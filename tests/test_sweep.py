@@ -309,6 +309,28 @@ def test_changed_sweep_file_is_refused_on_resume(tmp_path, capsys):
     assert "sweep file changed" in capsys.readouterr().err
 
 
+def test_a_comment_edit_does_not_block_a_resume(tmp_path, capsys):
+    """A sweep file or base scenario whose text changed but whose table did not (a
+    comment, the layout) resumes, and says so once; a changed value is refused."""
+    base = tmp_path / "base.toml"
+    base.write_text(FIG5.read_text())
+    path = tmp_path / "s.toml"
+    path.write_text(SWEEP.format(base=base.as_posix(), chunk=4, controllers='["adaptive"]'))
+    out = tmp_path / "out"
+    Store(out, load_spec(path))
+    path.write_text("# a note on this sweep\n" + path.read_text().replace("percent = 30", "percent   =   30"))
+    base.write_text(base.read_text() + "\n# checked by hand\n")
+    capsys.readouterr()
+    Store(out, load_spec(path), resume=True)
+    err = capsys.readouterr().err
+    assert err.count("its text changed but not what it says") == 2, err
+    Store(out, load_spec(path), resume=True)  # recorded as it is now: said no more
+    assert "text changed" not in capsys.readouterr().err
+    base.write_text(base.read_text().replace("[plant]", "[plant]\nM1 = 1.1"))
+    with pytest.raises(ResumeError, match="base scenario changed"):
+        Store(out, load_spec(path), resume=True)
+
+
 def _spec(**sections):
     raw = {"sweep": {"n": 4}, "sample": {}}
     for section, values in sections.items():

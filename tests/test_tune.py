@@ -515,6 +515,20 @@ def test_resume_continues_from_the_last_checkpoint(problem, trained, tmp_path, d
     assert [r["loss"] for r in resumed.history] == pytest.approx([r["loss"] for r in result.history], rel=1e-12)
 
 
+def test_a_comment_edit_keeps_the_problem_s_fingerprint(problem, tune_file, tmp_path):
+    """A checkpoint belongs to what the tune file and its base say, not to how they are
+    written: a comment or a layout change keeps the fingerprint (a resume goes on), a
+    changed value does not; checkpoints that recorded the text's fingerprint still load."""
+    edited = tmp_path / "edited.toml"
+    edited.write_text("# tried on 2026-12-22\n" + tune_file.read_text().replace("[batch]", "[batch]  # the batch"))
+    again = load_problem(edited)
+    assert again.fingerprint == problem.fingerprint and again.text_fingerprint != problem.text_fingerprint
+    assert problem.owns(problem.text_fingerprint) and not problem.owns(again.text_fingerprint)
+    changed = tmp_path / "changed.toml"
+    changed.write_text(tune_file.read_text().replace("[objective]", "[objective]\nsettle_weight = 3.0"))
+    assert load_problem(changed).fingerprint != problem.fingerprint
+
+
 def test_cli_writes_a_loadable_tuned_scenario(tune_file, problem, tmp_path):
     code = cli.main(argparse.Namespace(file=str(tune_file), out=str(tmp_path), resume=False))
     assert code == 0
@@ -604,6 +618,18 @@ def test_tune_file_errors_name_the_field(patch, message):
     with pytest.raises(TuneFileError) as e:
         from_dict(raw)
     assert message in str(e.value)
+
+
+def test_settings_the_method_never_reads_are_warned_of():
+    """[search] with the gradient, the optimiser's settings with a baseline: valid, but
+    unused, and said so (the CLI prints `Problem.warnings`)."""
+    base = {"problem": {"base": str(BASE)}, "batch": {"seed": 5}}
+    assert from_dict(base).warnings == ()
+    (w,) = from_dict({**base, "search": {"sigma": 0.5, "seed": 3}}).warnings
+    assert w.startswith("[search] seed, sigma: unused with [optimizer] method = 'adam'")
+    (w,) = from_dict({**base, "optimizer": {"method": "cmaes", "learning_rate": 0.1, "iterations": 40}}).warnings
+    assert w.startswith("[optimizer] learning_rate: unused with [optimizer] method = 'cmaes'")
+    assert from_dict({**base, "optimizer": {"method": "random"}, "search": {"sigma": 0.5}}).warnings == ()
 
 
 def test_curriculum_narrows_every_spread_and_then_draws_the_full_distribution(tune_file):

@@ -34,7 +34,6 @@ import copy
 import dataclasses
 import hashlib
 import itertools
-import json
 import math
 import re
 from pathlib import Path
@@ -47,6 +46,7 @@ from pydantic import BeforeValidator, Field
 
 from .. import limits
 from ..errors import SweepFileError, raises
+from ..files import table_sha256
 from ..scenario import PartialScenario, Scenario, ScenarioError, Simulation, from_dict, read_toml, to_toml
 from ..schema import (
     MAX_STEPS_LIMIT,
@@ -362,14 +362,14 @@ def from_spec_dict(raw: dict, base_dir=".", *, name="sweep", path=None) -> Sweep
     """Validate a sweep given as nested dicts (the parsed TOML); `base_dir` resolves `base`."""
     file = parse(SweepFile, raw, SweepFileError)
     sw = file.sweep
-    hashes = {"config": hashlib.sha256(json.dumps(raw, sort_keys=True, default=str).encode()).hexdigest()}
+    hashes = {"config": table_sha256(raw)}
     if path is not None:
         hashes["sweep"] = {"path": str(path), "sha256": sha256(path)}
     base_raw: dict = {}
     if sw.base is not None:
         base_path = Path(base_dir) / sw.base
         base_raw, _ = read_toml(base_path, "[sweep] base")
-        hashes["base"] = {"path": str(base_path), "sha256": sha256(base_path)}
+        hashes["base"] = {"path": str(base_path), "sha256": sha256(base_path), "config_sha256": table_sha256(base_raw)}
     controllers = [sw.controllers] if isinstance(sw.controllers, str) else sw.controllers
     cases = []
     for cname, craw in raw.get("cases", {"default": {}}).items():

@@ -231,20 +231,27 @@ class Store:
         write_bytes(path, blob)
 
     def _check(self, have, want):
+        """Refuse a resume whose rows would differ; a sweep file or base scenario whose
+        text changed but whose table did not (a comment, the layout) is taken, said
+        and recorded."""
         sweep_have = have.get("files", {}).get("sweep", {})
         sweep_want = want["files"].get("sweep", {})
-        if sweep_have.get("sha256") != sweep_want.get("sha256"):
+        same_table = have.get("config_sha256") == want["config_sha256"]
+        if sweep_have.get("sha256") != sweep_want.get("sha256") and not same_table:
             raise ResumeError(
                 f"refusing to resume {self.out}: it was started from sweep file {sweep_have.get('path')} "
                 f"(sha256 {str(sweep_have.get('sha256'))[:12]}...), but {sweep_want.get('path')} now hashes to "
                 f"{str(sweep_want.get('sha256'))[:12]}...; the sweep file changed. Restore it, or run the new "
                 "file into another --out folder"
             )
-        base_have, base_want = have.get("files", {}).get("base"), want["files"].get("base")
-        if (base_have or {}).get("sha256") != (base_want or {}).get("sha256"):
+        base_have, base_want = have.get("files", {}).get("base") or {}, want["files"].get("base") or {}
+        base_table = base_have.get("config_sha256") is not None and base_have.get("config_sha256") == base_want.get(
+            "config_sha256"
+        )
+        if base_have.get("sha256") != base_want.get("sha256") and not base_table:
             raise ResumeError(
                 f"refusing to resume {self.out}: its base scenario changed "
-                f"({(base_have or {}).get('path')} -> {(base_want or {}).get('path')}, different contents); "
+                f"({base_have.get('path')} -> {base_want.get('path')}, different contents); "
                 "run into another --out folder"
             )
         for key in _IDENTITY:
@@ -253,6 +260,15 @@ class Store:
                     f"refusing to resume {self.out}: manifest {key} = {have.get(key)!r}, this run has {want[key]!r}; "
                     "rows would not be comparable. Run into another --out folder"
                 )
+        files = have.setdefault("files", {})
+        if files == want["files"]:
+            return
+        for key, new in want["files"].items():
+            if files.get(key, {}).get("sha256") != new.get("sha256"):
+                self._log(f"{new.get('path')}: its text changed but not what it says (comments, layout); resuming")
+        if self.writer:  # recorded as they are now (a manifest from before records the tables too)
+            have["files"] = want["files"]
+            _write_json(self.out / MANIFEST, have)
 
     # ---- chunks
     def chunk_path(self, case: str, controller: str, k: int) -> Path:

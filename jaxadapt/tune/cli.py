@@ -100,6 +100,8 @@ def main(args) -> int:
     from .train import plot_history, train
     from .validate import markdown, training_solve, training_solve_warning, validate, write
 
+    for w in problem.warnings:
+        print(f"jaxadapt: warning: {w}", file=sys.stderr)
     for w in problem.base.warnings:
         print(f"jaxadapt: warning: [problem] base: {w}", file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
@@ -125,7 +127,11 @@ def main(args) -> int:
     report = validate(problem, tuned, progress=lambda m: print(m, flush=True))
     from .train import constants
 
-    report["warnings"] = {"base": list(problem.base.warnings), "tuned": list(tuned.warnings)}
+    report["warnings"] = {
+        "file": list(problem.warnings),
+        "base": list(problem.base.warnings),
+        "tuned": list(tuned.warnings),
+    }
     report["default_constants"] = constants(problem.tunable)
     report["tuned_constants"] = constants(result.tunable)
     report["training"] = {

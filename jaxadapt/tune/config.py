@@ -9,6 +9,7 @@ error is a `TuneFileError` naming the field (`[section] key: ...`).
 import dataclasses
 import hashlib
 import math
+import tomllib
 from pathlib import Path
 from typing import Annotated
 
@@ -20,6 +21,7 @@ from pydantic import BeforeValidator, Field
 
 from .. import limits
 from ..errors import TuneFileError, raises
+from ..files import table_sha256
 from ..filters import REALISATIONS
 from ..regulator import SWITCHES
 from ..scenario import Scenario, ScenarioError, load, read_toml
@@ -208,7 +210,13 @@ class Problem:
 
     path: Path
     config: dict  # every value, defaults filled in
-    fingerprint: str  # of the file and its base scenario: a checkpoint belongs to one problem
+    fingerprint: str  # of the file's and its base scenario's tables: a checkpoint belongs to one problem
+    text_fingerprint: str  # of their text, as checkpoints written before 2026-12-22 recorded
+
+    def owns(self, fingerprint: str) -> bool:
+        """Whether a checkpoint with this fingerprint belongs to this problem."""
+        return fingerprint in (self.fingerprint, self.text_fingerprint)
+
     base: Scenario
     tunable: Tunable  # the defaults, as unconstrained leaves
     spec: Tunable  # which leaves train
@@ -216,6 +224,7 @@ class Problem:
     objective: Objective
     integrator: Integrator
     ts: np.ndarray
+    warnings: tuple[str, ...] = ()  # valid but unused settings (printed on stderr, kept in validation.json)
 
     def sampler_at(self, iteration: int) -> Sampler:
         """The training distribution of `iteration`: the full one, or under a curriculum
@@ -378,11 +387,15 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
         state_max=i.state_max,
     )
     base_text = resolved.read_text()
-    fingerprint = hashlib.sha256(((text or repr(sorted(raw.items()))) + base_text).encode()).hexdigest()[:16]
+    # of what the files say, not how (a comment edit resumes); `text_fingerprint`, of
+    # their text, is what checkpoints written before 2026-12-22 hold
+    fingerprint = hashlib.sha256((table_sha256(raw) + table_sha256(tomllib.loads(base_text))).encode()).hexdigest()[:16]
+    text_fingerprint = hashlib.sha256(((text or repr(sorted(raw.items()))) + base_text).encode()).hexdigest()[:16]
     return Problem(
         path=Path(path) if path else Path(root),
         config=cfg,
         fingerprint=fingerprint,
+        text_fingerprint=text_fingerprint,
         base=base,
         tunable=tunable,
         spec=spec,
@@ -390,7 +403,23 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
         objective=objective,
         integrator=integrator,
         ts=save_times(o.t1, o.save_dt),
+        warnings=_unused(file.search, p),
     )
+
+
+#: the [optimizer] settings of the gradient path alone
+GRADIENT_ONLY = ("learning_rate", "schedule", "warmup", "clip_norm")
+
+
+def _unused(s: SearchSection, p: OptimizerSection) -> tuple[str, ...]:
+    """Settings the file gives that its method never reads: [search] with the gradient,
+    the optimiser's with a baseline."""
+    given = sorted(s.model_fields_set) if p.method == "adam" else [k for k in GRADIENT_ONLY if k in p.model_fields_set]
+    if not given:
+        return ()
+    section = "[search]" if p.method == "adam" else "[optimizer]"
+    reader = 'the baselines (method = "random" or "cmaes")' if p.method == "adam" else 'method = "adam"'
+    return (f"{section} {', '.join(given)}: unused with [optimizer] method = {p.method!r}; only {reader} read them",)
 
 
 def _vector(value: np.ndarray, where: str, n: int) -> np.ndarray:

@@ -160,7 +160,7 @@ def _load(out: Path, problem: Problem) -> dict | None:
         state = _read(path) if path.exists() else None
         if state is None:
             continue
-        if state["fingerprint"] != problem.fingerprint:
+        if not problem.owns(state["fingerprint"]):
             raise CheckpointError(f"{path}: checkpoint of a different tune problem (remove it or use another --out)")
         return state
     return None

@@ -260,7 +260,7 @@ def _load_latest(out: Path, problem: Problem, params, opt_state):
 
 
 def _load_checkpoint(path: Path, z: dict, problem: Problem, params, opt_state):
-    if str(z["fingerprint"]) != problem.fingerprint:
+    if not problem.owns(str(z["fingerprint"])):
         raise CheckpointError(f"{path}: checkpoint of a different tune problem (remove it or use another --out)")
     treedef = jax.tree_util.tree_structure((params, opt_state))
     old = jax.tree_util.tree_leaves((params, opt_state))
