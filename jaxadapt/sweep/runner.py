@@ -113,6 +113,14 @@ def _program(integrator: Integrator, mesh: Mesh):
     return jax.jit(sharded)
 
 
+@eqx.filter_jit
+def _templates(plant, design: Design, ts):
+    """A controller's loop and reducer, the engine program's template, built as one
+    program: op by op they are some fifty small ones, a second or two of compiling
+    on an empty cache. (Bitwise the same leaves on the shipped sweeps.)"""
+    return make_loop(plant, design), summary_reducer(design, ts)
+
+
 @functools.cache
 def _engine_program(integrator: Integrator, mesh: Mesh, lanes: int, ts: tuple, constants: _Constants, varying: tuple):
     """The engine's sweep program. `constants` holds the template loop and reducer;
@@ -261,7 +269,7 @@ class Runner:
             trees = {}
             for c in CONTROLLERS:  # all of them, whichever the spec runs: the same program
                 design = controller_design(sc.design, c)
-                trees[c] = (make_loop(ones, design), summary_reducer(design, ts))
+                trees[c] = _templates(ones, design, ts)
             flat = {c: jax.tree_util.tree_flatten(t) for c, t in trees.items()}
             (leaves, treedef), *others = flat.values()
             if any(td != treedef for _, td in others):  # pragma: no cover - controllers of other structures
