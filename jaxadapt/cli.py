@@ -87,8 +87,8 @@ def _common(top: bool) -> argparse.ArgumentParser:
         "--no-cache",
         action="store_true",
         default=False if top else argparse.SUPPRESS,
-        help="do not use the persistent compilation cache (default: on, in $JAXADAPT_CACHE_DIR or "
-        "~/.cache/jaxadapt/jax; also JAXADAPT_CACHE=0)",
+        help="do not use the persistent compilation cache (default: on, in $JAXADAPT_CACHE_DIR, else "
+        "$XDG_CACHE_HOME/jaxadapt/jax, else ~/.cache/jaxadapt/jax; also JAXADAPT_CACHE=0)",
     )
     p.add_argument(
         "--float32",
