@@ -194,4 +194,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    import argparse
+
+    argparse.ArgumentParser(description=__doc__.splitlines()[0] + " (no options; about 2 minutes)").parse_args()
     sys.exit(main())

@@ -435,14 +435,26 @@ def markdown(res: dict) -> str:
     return "\n".join(lines)
 
 
+#: the sections, in the order they run
+SECTIONS = ("sweep", "metrics", "gradient", "tune")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true")
     p.add_argument("--diffrax-n", type=int, default=None, help="reference sweep on this many samples per controller")
     p.add_argument("--skip", default="", help="comma-separated sections to skip: sweep,metrics,gradient,tune")
-    p.add_argument("--out", type=Path, default=HERE / "results" / "commands.json")
+    p.add_argument(
+        "--out", type=Path, default=None, help="default results/commands.json; with --quick results/commands_quick.json"
+    )
     a = p.parse_args(argv)
     skip = set(filter(None, a.skip.split(",")))
+    if unknown := sorted(skip - set(SECTIONS)):
+        p.error(f"--skip: unknown section(s) {', '.join(unknown)} (known: {', '.join(SECTIONS)})")
+    if a.out is None:
+        a.out = HERE / "results" / ("commands_quick.json" if a.quick else "commands.json")
+    if a.out.is_dir() or any(q.exists() and not q.is_dir() for q in a.out.parents):  # checked before the work
+        p.error(f"--out: {a.out} must be a file path whose folders are folders")
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -109,8 +109,9 @@ def main(argv=None):
             env=env,
             capture_output=True,
             text=True,
-            check=True,
         )
+        if out.returncode:
+            sys.exit(f"bench_plants.py: {plant} {realisation} failed (exit {out.returncode}):\n{out.stderr[-2000:]}")
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
         r = rows[-1]
         print(f"  compile {r['compile_s']:.1f} s, {r['rollout_step_us']:.1f} us per rollout-step", file=sys.stderr)

@@ -37,8 +37,20 @@ def parse_args(argv=None):
         default=None,
         help="batch sizes of the jaxadapt rows (default 1,10,100,1000,10000; quick: 1000)",
     )
-    p.add_argument("--out", type=Path, default=HERE / "results" / "latest.json")
-    return p.parse_args(argv)
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="writes OUT and OUT with .md (default results/latest.json; with --quick results/latest_quick.json)",
+    )
+    args = p.parse_args(argv)
+    if args.sizes is not None and min(args.sizes) <= 0:
+        p.error(f"--sizes: batch sizes must be positive, got {args.sizes}")
+    if args.out is None:
+        args.out = HERE / "results" / ("latest_quick.json" if args.quick else "latest.json")
+    if args.out.is_dir() or any(q.exists() and not q.is_dir() for q in args.out.parents):
+        p.error(f"--out: {args.out} must be a file path whose folders are folders")
+    return args
 
 
 # ---------------------------------------------------------------- measurement helpers
@@ -131,6 +143,7 @@ def main(argv=None):
     BOX = float(np.pi / 3)
     SIZES = args.sizes or ([1000] if quick else [1, 10, 100, 1000, 10000])
     N_MAX = max(SIZES)
+    RK4_SIZES = [1000] if quick else SIZES  # the fixed-step rows
     N_ACC = 8 if quick else 48  # accuracy subset (tight scipy reference)
     N_SCIPY = 2 if quick else 12  # timed scipy loop
     REPEATS = 1 if quick else 2
@@ -359,7 +372,7 @@ def main(argv=None):
         sizes = SIZES if (dtype_name == "float64" or not quick) else [1000]
         for n in sizes:
             run_fast(Integrator(**ADAPTIVE[dtype_name]), dtype, n)
-        for n in sizes if not quick else ([1000] if dtype_name == "float64" else []):
+        for n in RK4_SIZES if (dtype_name == "float64" or not quick) else []:
             run_fast(Integrator(**FIXED), dtype, n)
     if len(devices) > 1:
         run_fast(Integrator(**ADAPTIVE["float64"]), jnp.float64, N_MAX, n_devices=len(devices))
@@ -603,7 +616,9 @@ def main(argv=None):
     )
     head1 = find("jaxadapt simulate_batch", "float64", "tsit5", N_MAX)
     head = head or head1
-    rk4_fast = find("jaxadapt simulate_batch", "float64", "rk4", max(n for n in SIZES if n <= 1000))
+    rk4_fast = find(
+        "jaxadapt simulate_batch", "float64", "rk4", max((n for n in RK4_SIZES if n <= 1000), default=min(RK4_SIZES))
+    )
     scale = 10000 / N_MAX
     wall_10k = head["wall_s"] * scale
     np_steps = int(np.ceil(T / h_matched))

@@ -3,11 +3,16 @@
 python benchmarks/collect_tune_scale.py /work/runs   # the folder holding scale/, scale_settle*/, scale_curriculum/
 """
 
+import argparse
 import json
 import sys
 from pathlib import Path
 
-R = Path(sys.argv[1] if len(sys.argv) > 1 else "/work/runs")
+ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+ap.add_argument("runs", nargs="?", type=Path, default=Path("/work/runs"), help="the folder of the study's runs")
+R = ap.parse_args().runs
+if not R.is_dir():
+    sys.exit(f"collect_tune_scale.py: {R} is not a folder (the one holding scale/, scale_settle*/, scale_curriculum/)")
 RESULTS = Path(__file__).resolve().parent / "results"
 runs = {
     "settle_weight 1": [R / "scale/adam-1", R / "scale/adam-2", R / "scale/cmaes-1"],
@@ -32,6 +37,8 @@ for objective, folders in runs.items():
         out["runs"].append(
             {"objective": objective, "folder": f.name, "budget": v["budget"], "rows": v["rows"], "fig5": fig5}
         )
+if not out["runs"]:  # never write an empty study over the committed one
+    sys.exit(f"collect_tune_scale.py: no run of the study (a validation.json) under {R}; nothing written")
 out["tables"] = {}
 for name, path in (
     ("settle_weight 1, seed 1", R / "scale1.log"),

@@ -39,6 +39,10 @@ def main(argv=None) -> int:
     p.add_argument("--size", type=int, default=64)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
+    if a.batches < 2 or a.size <= 0:
+        p.error(f"--batches must be at least 2 (a cosine needs two), --size positive; got {a.batches}, {a.size}")
+    if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
 
     from jaxadapt.cache import enable_cache
     from jaxadapt.scenario import read_toml

@@ -157,6 +157,8 @@ def measure(scenario: Path, plain: bool, root: Path = ROOT) -> dict:
         for k in ("first", "second"):
             wall, cpu, p = _run(cmd, env, root)
             out[k] = json.loads(p.stdout.strip().splitlines()[-1])
+            if out[k]["code"] not in (0, 3):  # 3: ran, and the run diverged (timed all the same)
+                sys.exit(f"jaxadapt simulate {scenario} failed (exit {out[k]['code']}):\n{p.stderr[-2000:]}")
             out[k]["outside_wall"], out[k]["outside_cpu"] = wall, cpu
         out["cache_files"], out["cache_bytes"] = _cache_size(tmp / "cache-instrumented")
     return out
@@ -224,6 +226,8 @@ def main() -> int:
         "--root", type=Path, default=ROOT, help="the checkout whose jaxadapt is measured (default: this one)"
     )
     args = p.parse_args()
+    if args.repeats <= 0:
+        p.error(f"--repeats: must be positive, got {args.repeats}")
     runs = [measure(args.scenario.resolve(), not args.no_plain, args.root.resolve()) for _ in range(args.repeats)]
     best = _best(runs)
     text = table(best)

@@ -14,7 +14,7 @@ cost error of the rollouts that neither stops, and the steps taken. With
 at the step, a half and a quarter of it: their norms and cosines (adaptive steps
 have no reverse mode here, so the finest RK4 is the reference).
 
-    python benchmarks/train_discretisation.py [--tune sweeps/tune.toml] [--run DIR ...] [--batches 0 1] [--gradients]
+    python benchmarks/train_discretisation.py [--tune sweeps/tune.toml] [--run DIR [--run DIR ...]] [--batches 0 1] [--gradients]
 
 writes benchmarks/results/train_discretisation.{json,md} (`--out PATH`: PATH.json and PATH.md).
 """
@@ -123,7 +123,7 @@ def gradients(problem, params, static, batch, ts, b) -> dict:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--tune", default="sweeps/tune.toml")
+    ap.add_argument("--tune", default=str(Path(__file__).resolve().parents[1] / "sweeps" / "tune.toml"))
     ap.add_argument("--run", type=Path, action="append", default=[], help="a `jaxadapt tune` output folder")
     ap.add_argument("--batches", type=int, nargs="+", default=[0, 1])
     ap.add_argument("--gradients", action="store_true", help="also the gradient at the defaults, per step size")

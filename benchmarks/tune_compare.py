@@ -133,13 +133,20 @@ def main(argv=None) -> int:
         help="override a value of the tune file (TOML syntax), e.g. --set batch.size=128",
     )
     a = p.parse_args(argv)
+    if bad := [d for d in a.design if "=" not in d or not d.split("=", 1)[1]]:
+        p.error(f"--design {bad[0]}: write NAME=SCENARIO.toml")
     src = Path(a.file).resolve()
     raw = tomllib.loads(src.read_text())
     for item in a.set:
         key, _, value = item.partition("=")
         section, _, name = key.partition(".")
-        raw.setdefault(section, {})[name] = tomllib.loads(f"v = {value}")["v"]
-    out = Path(a.out)
+        try:
+            raw.setdefault(section, {})[name] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError as e:
+            p.error(f"--set {item}: write SECTION.KEY=VALUE with a TOML value (strings quoted: '\"vmap\"'); {e}")
+    out = Path(a.out).resolve()  # the jaxadapt commands run in the repository
+    if out.exists() and not out.is_dir():
+        p.error(f"--out: {a.out} is a file, not a folder")
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for seed in a.seeds:

@@ -4,7 +4,8 @@ whose K(0) is also perturbed (docs/tuning.md, "Where tuning cannot help").
     nice -n 10 python benchmarks/tune_k_spread.py sweeps/tune.toml /work/runs/tune/tuned.toml [size]
 """
 
-import sys
+import argparse
+from pathlib import Path
 
 import jax
 
@@ -17,8 +18,10 @@ from jaxadapt.sweep.samplers import Sampler  # noqa: E402
 from jaxadapt.tune.config import load_problem  # noqa: E402
 from jaxadapt.tune.validate import rollouts, summarise  # noqa: E402
 
+REPO = Path(__file__).resolve().parents[1]
 
-def main(tune="sweeps/tune.toml", tuned="/work/runs/tune/tuned.toml", size=256):
+
+def main(tune=REPO / "sweeps" / "tune.toml", tuned="/work/runs/tune/tuned.toml", size=256):
     p = load_problem(tune)
     tuned = load(tuned)
     b, v = p.config["batch"], p.config["validate"]
@@ -60,4 +63,11 @@ def main(tune="sweeps/tune.toml", tuned="/work/runs/tune/tuned.toml", size=256):
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:3], *(int(x) for x in sys.argv[3:4]))
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("tune", nargs="?", default=REPO / "sweeps" / "tune.toml", help="the tune file")
+    ap.add_argument("tuned", nargs="?", default="/work/runs/tune/tuned.toml", help="its tuned.toml")
+    ap.add_argument("size", nargs="?", type=int, default=256, help="held-out rollouts per row")
+    a = ap.parse_args()
+    if a.size <= 0:
+        ap.error(f"size: must be positive, got {a.size}")
+    main(a.tune, a.tuned, a.size)
