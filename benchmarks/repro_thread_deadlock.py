@@ -45,6 +45,8 @@ def main() -> int:
         "--dispatch", choices=("threads", "main"), default="threads", help="a thread per device, or the main thread"
     )
     a = p.parse_args()
+    if a.devices <= 0 or a.iterations <= 0:
+        p.error(f"--devices and --iterations must be positive, got {a.devices}, {a.iterations}")
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={a.devices}"
     import jax
     import numpy as np
