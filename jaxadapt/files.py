@@ -90,6 +90,13 @@ def sha256_file(path) -> str:
     return h.hexdigest()
 
 
+def finite_rows(leaves, lead: int = 1) -> np.ndarray:
+    """Whether every value of `leaves` is finite, per entry of their `lead` leading
+    axes (saved times; or rollouts and saved times): the stopping step of a rollout
+    that overflowed can save times that are not numbers, which are not data."""
+    return np.all([np.isfinite(np.reshape(x, (*np.shape(x)[:lead], -1))).all(axis=-1) for x in leaves], axis=0)
+
+
 def table_sha256(raw: dict) -> str:
     """sha256 of a parsed TOML table: what a file says, not how it is written (its
     comments, layout and key order), so that a resume survives an edit of a comment."""

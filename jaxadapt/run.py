@@ -8,7 +8,7 @@ import numpy as np
 from .assemble import initial_state, make_loop
 from .cache import cacheable_checks, lowered_program, storable_outputs
 from .closed_loop import ClosedLoopState
-from .files import write_npz
+from .files import finite_rows, write_npz
 from .metrics import Summary, summarise_trace, trace_fn
 from .observer import ObserverState
 from .regulator import RegulatorState
@@ -66,17 +66,11 @@ def run(scenario: Scenario) -> Result:
     return Result(Rollout(*fields), sig, np.asarray(margin), summary)
 
 
-def _finite_rows(*trees) -> np.ndarray:
-    """Per saved time (the leading axis): whether every value there is finite."""
-    leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(trees)]
-    return np.all([np.isfinite(x.reshape(x.shape[0], -1)).all(axis=1) for x in leaves], axis=0)
-
-
 def save_npz(path, result: Result, loop_matrices) -> None:
     """RUN.npz at exactly `path`: the valid part of the trajectory (an early stop truncates
     it, before the saved times of the stopping step that did not come out finite)."""
     r, s = result.rollout, result.signals
-    keep = np.asarray(r.valid) & _finite_rows(r.states, s)
+    keep = np.asarray(r.valid) & finite_rows(jax.tree_util.tree_leaves((r.states, s)))
     data = {
         "t": np.asarray(r.ts)[keep],
         "y": s["y"][keep],

@@ -94,6 +94,17 @@ def test_run_file_leaves_out_saved_times_that_are_not_finite(tmp_path):
         assert all(np.all(np.isfinite(f[k])) for k in ("y", "u", "x_hat", "plant_state"))
 
 
+def test_finite_rows_mark_each_saved_time_and_rollout():
+    """What RUN.npz and a sweep's kept trajectories leave out: a saved time (of one
+    rollout) where any value is not finite."""
+    from jaxadapt.files import finite_rows
+
+    x, y = np.zeros((2, 3, 4)), np.zeros((2, 3))
+    x[1, 2, 0], y[0, 1] = np.nan, np.inf
+    assert finite_rows([x, y], lead=2).tolist() == [[True, False, True], [True, True, False]]
+    assert finite_rows([x[1]]).tolist() == [True, True, False]
+
+
 def test_plots_of_a_run_stopped_at_its_first_saved_time(tmp_path):
     """One saved time (max_steps = 1): the plots are written, with no matplotlib
     warning (an error under this suite's filterwarnings)."""

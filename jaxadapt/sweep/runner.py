@@ -40,6 +40,7 @@ from ..assemble import Design, Initial, initial_state, make_loop
 from ..cache import cacheable_checks, lowered_program
 from ..design import plant_truth
 from ..engine import reduce_batch
+from ..files import finite_rows
 from ..metrics import summarise_trace, summary_reducer, trace_fn
 from ..scenario import Scenario
 from ..simulate import Integrator, save_times, simulate
@@ -146,10 +147,7 @@ def _trajectory_program(integrator: Integrator):
     def one(plant, initial, design, ts):
         loop = make_loop(plant, design)
         r = simulate(loop, initial_state(loop, initial), ts, integrator, saveat_fn=trace_fn(loop, design))
-        kept = {k: getattr(r.states, k) for k in TRAJECTORY_KEYS}
-        # the stopping step's saved times are not data where they did not come out finite
-        finite = jnp.all(jnp.stack([jnp.isfinite(x.reshape(x.shape[0], -1)).all(axis=1) for x in kept.values()]), 0)
-        return {**kept, "valid": r.valid & finite, "status": r.status}
+        return {**{k: getattr(r.states, k) for k in TRAJECTORY_KEYS}, "valid": r.valid, "status": r.status}
 
     return jax.jit(jax.vmap(one, in_axes=(0, 0, None, None)))
 
@@ -351,8 +349,9 @@ class Runner:
         ts = save_times(float(case.scenario.ts[-1]), self.spec.trajectory_dt)
         design = controller_design(case.scenario.design, controller)
         out = _trajectory_program(case.scenario.integrator)(drawn.plant, drawn.initial, design, jnp.asarray(ts))
-        # computed whole on every process (not sharded): no gather
-        return {"t": ts, "index": indices, **jax.device_get(out), **jax.device_get(drawn.values)}
+        out = jax.device_get(out)  # computed whole on every process (not sharded): no gather
+        out["valid"] = out["valid"] & finite_rows([out[k] for k in TRAJECTORY_KEYS], lead=2)
+        return {"t": ts, "index": indices, **out, **jax.device_get(drawn.values)}
 
 
 def _groups(todo, capacity: int):

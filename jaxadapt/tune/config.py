@@ -212,11 +212,6 @@ class Problem:
     config: dict  # every value, defaults filled in
     fingerprint: str  # of the file's and its base scenario's tables: a checkpoint belongs to one problem
     text_fingerprint: str  # of their text, as checkpoints written before 2026-12-22 recorded
-
-    def owns(self, fingerprint: str) -> bool:
-        """Whether a checkpoint with this fingerprint belongs to this problem."""
-        return fingerprint in (self.fingerprint, self.text_fingerprint)
-
     base: Scenario
     tunable: Tunable  # the defaults, as unconstrained leaves
     spec: Tunable  # which leaves train
@@ -225,6 +220,10 @@ class Problem:
     integrator: Integrator
     ts: np.ndarray
     warnings: tuple[str, ...] = ()  # valid but unused settings (printed on stderr, kept in validation.json)
+
+    def owns(self, fingerprint: str) -> bool:
+        """Whether a checkpoint with this fingerprint belongs to this problem."""
+        return fingerprint in (self.fingerprint, self.text_fingerprint)
 
     def sampler_at(self, iteration: int) -> Sampler:
         """The training distribution of `iteration`: the full one, or under a curriculum
