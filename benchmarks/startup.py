@@ -249,7 +249,14 @@ def main() -> int:
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    md = args.out.with_suffix(".md")
+    e = result["env"]
+    md.write_text(
+        f"# Start-up of `jaxadapt simulate {args.scenario.name}` ({e['time']})\n\n"
+        f"{e['cpus']} CPUs, load average {tuple(round(x, 2) for x in e['load_average'])}; "
+        f"the best of {args.repeats} pair(s) of runs, each pair on a fresh cache\n\n{text}\n"
+    )
+    print(f"wrote {args.out} and {md}")
     return 0
 
 
