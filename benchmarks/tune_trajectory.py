@@ -14,6 +14,7 @@ DIR/trajectory.{json,md} and, with `--results`, benchmarks/results/tune_trajecto
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import time
@@ -37,8 +38,6 @@ def main() -> int:
     if (out / "checkpoint.npz").exists():
         p.error(f"{out} holds a checkpoint; choose another --out")
 
-    import os
-
     os.environ["XLA_FLAGS"] = (
         f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
     )
@@ -50,7 +49,7 @@ def main() -> int:
     from jaxadapt.tune.cli import write_tuned
     from jaxadapt.tune.config import load_problem
     from jaxadapt.tune.train import _load_checkpoint, _read_checkpoint, optimizer_for, train
-    from jaxadapt.tune.validate import accurate, held_out, rollouts, summarise
+    from jaxadapt.tune.validate import held_out, summarise
 
     enable_cache()
     problem = load_problem(a.tune)
@@ -71,23 +70,6 @@ def main() -> int:
     opt_state = optimizer.init(params)
     vc = problem.config["validate"]
     switch = vc["switches"][0]
-    selection_integrator = accurate(vc, problem.base.integrator)
-
-    def select(scenario):
-        return rollouts(
-            scenario,
-            switch,
-            problem.config["integrator"]["realisation"],
-            problem.sampler,
-            a.select_seed,
-            a.select_size,
-            vc["t1"],
-            problem.config["objective"]["save_dt"],
-            selection_integrator,
-            problem.objective,
-            vc["chunk"],
-        )
-
     rows = []
     designs = [(0, problem.base)] + [(int(f.stem.split("_")[1]), f) for f in sorted(kept.glob("iteration_*.npz"))]
     for iteration, source in designs:
@@ -99,7 +81,7 @@ def main() -> int:
             folder.mkdir(exist_ok=True)
             scenario = write_tuned(folder, problem, eqx.combine(trained, static))
         h = summarise(held_out(problem, scenario, switch), vc["cvar_alpha"])
-        s = summarise(select(scenario), vc["cvar_alpha"])
+        s = summarise(held_out(problem, scenario, switch, a.select_size, a.select_seed), vc["cvar_alpha"])
         loss = history[iteration - 1]["loss"] if iteration else None
         rows.append({"iteration": iteration, "training_loss": loss, "held_out": h, "selection": s})
         print(

@@ -122,9 +122,10 @@ def accurate(vc: dict, limits: Integrator) -> Integrator:
     )
 
 
-def held_out(problem, scenario: Scenario, switch: str, size: int | None = None) -> dict:
+def held_out(problem, scenario: Scenario, switch: str, size: int | None = None, seed: int | None = None) -> dict:
     """`rollouts` of `scenario` on `problem`'s held-out batch (`[validate]`; its first
-    `size` rollouts if given), with the accurate adaptive solver and the scenario's limits."""
+    `size` rollouts if given, another batch of the same distribution with `seed`), with
+    the accurate adaptive solver and the scenario's limits."""
     vc = problem.config["validate"]
     integrator = accurate(vc, scenario.integrator)
     return rollouts(
@@ -132,7 +133,7 @@ def held_out(problem, scenario: Scenario, switch: str, size: int | None = None) 
         switch,
         problem.config["integrator"]["realisation"],
         problem.sampler,
-        vc["seed"],
+        vc["seed"] if seed is None else seed,
         vc["size"] if size is None else size,
         vc["t1"],
         problem.config["objective"]["save_dt"],
