@@ -119,6 +119,27 @@ def _host_devices(args) -> str | None:
     return None
 
 
+def _wide_vectors(args) -> None:
+    """Before jax starts its backend: on a CPU with AVX-512, `sweep` lets XLA's CPU code
+    use 512-bit vectors (XLA's default is 256) unless XLA_FLAGS sets the width. The
+    batch engine's arithmetic is per lane, so its rows are the same bits at either
+    width (all 20,000 of perturb30: the same rollouts.csv); a perturb30 sweep took 9 %
+    less wall time (docs/sweeps.md). Not for `tune`, whose matrix products (the vmap
+    layout) change in their last bits with the width."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if args.command != "sweep" or "xla_cpu_prefer_vector_width" in flags or not _avx512():
+        return
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_cpu_prefer_vector_width=512".strip()
+
+
+def _avx512() -> bool:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return any(line.startswith("flags") and " avx512f" in line for line in f)
+    except OSError:  # not Linux
+        return False
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxadapt",
@@ -216,6 +237,7 @@ def _main(argv) -> int:
     if message:
         print(f"jaxadapt: error: {message}", file=sys.stderr)
         return 2
+    _wide_vectors(args)
     try:
         import jax
 

@@ -555,6 +555,25 @@ def test_sweep_and_tune_use_every_core_by_default(monkeypatch):
     assert p.stdout.strip() == str(os.cpu_count()), p.stderr
 
 
+def test_sweep_asks_for_wide_vectors_on_avx512_only(monkeypatch):
+    """`sweep` adds XLA's 512-bit vector width on an AVX-512 CPU, unless XLA_FLAGS sets
+    a width; `tune` and `simulate` keep XLA's default."""
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    monkeypatch.setattr(cli, "_avx512", lambda: True)
+    for command in ("tune", "simulate"):
+        cli._wide_vectors(Namespace(command=command))
+        assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2"
+    cli._wide_vectors(Namespace(command="sweep"))
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2 --xla_cpu_prefer_vector_width=512"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_prefer_vector_width=256")
+    cli._wide_vectors(Namespace(command="sweep"))
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_prefer_vector_width=256"
+    monkeypatch.delenv("XLA_FLAGS")
+    monkeypatch.setattr(cli, "_avx512", lambda: False)
+    cli._wide_vectors(Namespace(command="sweep"))
+    assert "XLA_FLAGS" not in os.environ
+
+
 def test_atomic_write_refuses_the_savez_pitfall(tmp_path):
     """np.savez(name) writes name + ".npz": atomic_write notices instead of renaming an empty file."""
     from jaxadapt.files import atomic_write

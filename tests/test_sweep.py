@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from helpers import batched_lapack_calls
 
-from jaxadapt import TwoLinkArm, plant_truth
+from jaxadapt import TwoLinkArm, cli, plant_truth
 from jaxadapt.cache import cacheable_checks
 from jaxadapt.cli import main as cli_main
 from jaxadapt.errors import SweepFileError
@@ -251,6 +251,28 @@ def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_
     assert json.loads((out / "manifest.json").read_text())["lanes"] == 4
     run_sweep(load_spec(path), out, resume=True, progress=False, plots=False)
     assert (out / "rollouts.csv").read_text() == reference
+
+
+@pytest.mark.skipif(not cli._avx512(), reason="no AVX-512: XLA's vectors are 256 bits at most")
+def test_vector_width_does_not_change_rows(tmp_path):
+    """`jaxadapt sweep` asks XLA for 512-bit vectors on an AVX-512 CPU (`cli._wide_vectors`):
+    the engine's arithmetic is per lane, so its rows are the same bits at 256 and 512.
+    Both runs optimised as a user's are (LLVM vectorises; the tests' own setting skips it)."""
+    path = write_sweep(tmp_path, 64)
+    tables = []
+    for width in (256, 512):
+        out = tmp_path / f"out{width}"
+        env = {"XLA_FLAGS": f"--xla_cpu_prefer_vector_width={width}"}
+        proc = _cli(
+            ["sweep", str(path), "--out", str(out), "--devices", "1"],
+            env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        stdout, stderr = proc.communicate(timeout=900)
+        assert proc.returncode == 0, stderr[-3000:]
+        tables.append((out / "rollouts.csv").read_bytes())
+    assert tables[0] == tables[1]
 
 
 def test_unstable_sample_is_data_and_rows_match_single_runs(tmp_path):
