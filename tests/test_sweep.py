@@ -331,6 +331,29 @@ def test_changed_sweep_file_is_refused_on_resume(tmp_path, capsys):
     assert "sweep file changed" in capsys.readouterr().err
 
 
+def test_a_diffrax_sweep_resumes_only_at_its_vector_width(tmp_path, monkeypatch):
+    """The manifest records XLA's CPU vector width; a resume under another refuses
+    the diffrax path (whose rows differ in their last bits between widths), not the
+    engine (whose rows do not: test_vector_width_does_not_change_rows)."""
+    for engine in ("unrolled", "diffrax"):
+        path = write_sweep(tmp_path, 4, name=f"{engine}.toml")
+        path.write_text(path.read_text().replace("lanes = 4", f'lanes = 4\nengine = "{engine}"'))
+        out = tmp_path / engine
+        monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_prefer_vector_width=512")
+        Store(out, load_spec(path))
+        assert json.loads((out / "manifest.json").read_text())["vector_width"] == "512"
+        Store(out, load_spec(path), resume=True)
+        monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_prefer_vector_width=256")
+        if engine == "diffrax":
+            with pytest.raises(ResumeError, match="vector width 512, this run has 256"):
+                Store(out, load_spec(path), resume=True)
+            monkeypatch.delenv("XLA_FLAGS")
+            with pytest.raises(ResumeError, match="this run has default"):
+                Store(out, load_spec(path), resume=True)
+        else:
+            Store(out, load_spec(path), resume=True)
+
+
 def test_a_comment_edit_does_not_block_a_resume(tmp_path, capsys):
     """A sweep file or base scenario whose text changed but whose table did not (a
     comment, the layout) resumes, and says so once; a changed value is refused."""

@@ -21,6 +21,7 @@ import hashlib
 import io
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -80,6 +81,16 @@ BOOLS = ("settled", "B_hat_settled", "G_hat_settled", "K_settled")
 INTS = ("index", "seed", "num_steps")
 
 
+def vector_width() -> str:
+    """XLA's CPU vector width as `XLA_FLAGS` sets it ("default" if it does not):
+    `jaxadapt sweep` asks for 512 bits on an AVX-512 CPU (`jaxadapt.cli`)."""
+    width = "default"
+    for flag in os.environ.get("XLA_FLAGS", "").split():
+        if flag.startswith("--xla_cpu_prefer_vector_width="):
+            width = flag.split("=", 1)[1]
+    return width
+
+
 def manifest_for(spec: SweepSpec) -> dict:
     return {
         "format": FORMAT,
@@ -94,6 +105,7 @@ def manifest_for(spec: SweepSpec) -> dict:
         "chunk": spec.chunk,
         "lanes": spec.lanes,
         "engine": spec.engine,
+        "vector_width": vector_width(),
         "units": [
             {"case": c.name, "controller": k, "n": c.n, "chunks": math.ceil(c.n / spec.chunk)} for c, k in spec.units()
         ],
@@ -260,6 +272,16 @@ class Store:
                     f"refusing to resume {self.out}: manifest {key} = {have.get(key)!r}, this run has {want[key]!r}; "
                     "rows would not be comparable. Run into another --out folder"
                 )
+        # the engine's rows are the same bits at any vector width, the diffrax path's are not
+        # (docs/sweeps.md, "Wide vectors"); a manifest from before the width was recorded has none
+        width = have.get("vector_width", want["vector_width"])
+        if want["engine"] == "diffrax" and width != want["vector_width"]:
+            raise ResumeError(
+                f"refusing to resume {self.out}: its diffrax-engine rows were computed with XLA's CPU vector "
+                f"width {width}, this run has {want['vector_width']} (XLA_FLAGS, or another CPU), and the diffrax "
+                "path's rows differ in their last bits between widths. Resume with the XLA_FLAGS of the first run "
+                "(--xla_cpu_prefer_vector_width), or run into another --out folder"
+            )
         files = have.setdefault("files", {})
         if files == want["files"]:
             return
