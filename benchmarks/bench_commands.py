@@ -7,7 +7,8 @@ paths, in one run (issue 8).
 
 1. `jaxadapt sweep sweeps/perturb30.toml` on the engine and with `--engine diffrax`,
    each in a fresh process with a fresh compilation cache (compilation included),
-   then the engine once more with the cache warm. `--diffrax-n N` runs the reference
+   then the engine once more with the cache warm and, on a CPU with AVX-512, cold at
+   XLA's own 256-bit vector width (the sweep asks for 512). `--diffrax-n N` runs the reference
    on the first N samples per controller only (a copy of the file with n = N) and
    scales its time to the full file (said so in the table; an estimate, which on
    2026-12-17 was 35 % off: the default runs the whole file).
@@ -108,6 +109,15 @@ def bench_sweeps(quick: bool, diffrax_n: int | None, work: Path) -> dict:
         print(out["rows"][-1]["command"], f"{r['wall_s']:.1f} s", flush=True)
     if not quick:  # the sweep's own result, to set beside docs/results.md's table
         shutil.copy(work / "out-0" / "summary.json", HERE / "results" / "commands_perturb30_summary.json")
+    from jaxadapt.cli import _avx512
+
+    if _avx512():  # the sweep asks for 512-bit vectors here (docs/sweeps.md, "Wide vectors"): XLA's own width beside it
+        narrow = {"JAXADAPT_CACHE_DIR": str(work / "cache-256"), "XLA_FLAGS": "--xla_cpu_prefer_vector_width=256"}
+        r = run_command(["sweep", str(path), "--out", str(work / "out-256")], narrow)
+        same = (work / "out-256" / "rollouts.csv").read_bytes() == (work / "out-0" / "rollouts.csv").read_bytes()
+        out["rows"].append({"command": "jaxadapt sweep (engine, cold cache, 256-bit vectors)", "rollouts": total, **r})
+        out["narrow_same_rows"] = same
+        print(out["rows"][-1]["command"], f"{r['wall_s']:.1f} s, the same rows: {same}", flush=True)
     ref_path, ref_total = path, total
     if diffrax_n is not None:
         (work / "sub").mkdir()
@@ -362,6 +372,16 @@ def markdown(res: dict) -> str:
         f"Speed-up of the engine over `--engine diffrax`: {s['speedup_cold']:.1f}x (cold cache), "
         f"{s['speedup_warm']:.1f}x (warm cache).",
     ]
+    if "narrow_same_rows" in s:
+        lines += [
+            'On this AVX-512 CPU the sweep asks XLA for 512-bit vectors (docs/sweeps.md, "Wide vectors"); the '
+            "256-bit row is XLA's own width, cold, in the same run. Its rollouts.csv is "
+            + (
+                "byte-identical to the 512-bit run's."
+                if s["narrow_same_rows"]
+                else "**not** identical to the 512-bit run's."
+            )
+        ]
     if any("extrapolated_wall_s" in r for r in s["rows"]):
         lines += [
             "The reference's time is its wall time on the slice scaled linearly, compilation included: "
