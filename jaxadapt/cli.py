@@ -123,7 +123,7 @@ def _wide_vectors(args) -> None:
     """Before jax starts its backend: on a CPU with AVX-512, `sweep` lets XLA's CPU code
     use 512-bit vectors (XLA's default is 256) unless XLA_FLAGS sets the width. The
     batch engine's arithmetic is per lane, so its rows are the same bits at either
-    width (all 20,000 of perturb30: the same rollouts.csv); a perturb30 sweep took 9 %
+    width (all 20,000 of perturb30: the same rollouts.csv); a perturb30 sweep took 6-9 %
     less wall time (docs/sweeps.md). Not for `tune`, whose matrix products (the vmap
     layout) change in their last bits with the width."""
     flags = os.environ.get("XLA_FLAGS", "")
