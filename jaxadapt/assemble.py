@@ -99,6 +99,8 @@ def perturb_estimates(key, init: Initial, spread_B_hat=0.0, spread_G_hat=0.0, sp
     kB, kG, kK = jax.random.split(key, 3)
 
     def scale(k, x, r):
+        if isinstance(r, int | float) and r == 0:  # x (1 + 0 N) is x: no draw to compile
+            return x
         return x * (1 + r * jax.random.normal(k, jnp.shape(x), jnp.result_type(x)))
 
     return init._replace(

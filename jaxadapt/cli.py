@@ -6,6 +6,7 @@ the traceback).
 """
 
 import argparse
+import gc
 import os
 import signal
 import sys
@@ -214,6 +215,9 @@ def console() -> None:
     and tearing XLA down beside it aborted the process). Results are written
     atomically, so nothing half-written is left behind. Once `main` has returned, a
     Ctrl-C ends the process at once (jax's exit handlers would print its traceback)."""
+    # tracing allocates millions of short-lived objects beside jax's large heap: rarer
+    # collections cut a cold sweep's trace by about a sixth (docs/sweeps.md)
+    gc.set_threshold(10_000, 50, 50)
     code = main()
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     if code == 130:

@@ -524,7 +524,7 @@ def test_interrupted_prepare_does_not_wait_for_the_compiles(tmp_path, monkeypatc
     monkeypatch.setattr(runner, "draw", interrupted)
     try:
         with pytest.raises(KeyboardInterrupt):
-            runner.prepare([(spec.cases[0], "adaptive")])
+            runner.prepare([(spec.cases[0], "adaptive")], [(spec.cases[0], [0])])
         assert not finished.is_set()  # left while the compile still ran
     finally:
         release.set()

@@ -150,6 +150,25 @@ def test_chunks_join_into_calls_of_one_unit_up_to_capacity():
     assert sizes == [20, 30]  # two calls (not 40 and 10), cut at a boundary nearest 25
 
 
+def test_the_first_cases_calls_are_drawn_while_the_programs_compile(monkeypatch):
+    """`run_sweep` hands `Runner.prepare` the first case's samples in the spans its
+    calls will ask for (the other controller's calls are the same spans), as many as
+    the runner keeps, and none of another case."""
+    from types import SimpleNamespace
+
+    from jaxadapt.sweep import runner as runner_module
+
+    a, b = SimpleNamespace(name="a"), SimpleNamespace(name="b")
+    todo = [(a, c, k, 10 * k, 10 * k + 10) for c in ("adaptive", "frozen") for k in range(5)]
+    todo += [(b, "adaptive", 0, 0, 10)]
+    groups = list(runner_module._groups(todo, capacity=25))
+    spans = [(case.name, int(i[0]), int(i[-1]) + 1) for case, i in runner_module._first_draws(groups)]
+    assert spans == [("a", 0, 20), ("a", 20, 30), ("a", 30, 50)]
+    monkeypatch.setattr(runner_module, "KEEP_DRAWN", 30)
+    spans = [(case.name, int(i[0]), int(i[-1]) + 1) for case, i in runner_module._first_draws(groups)]
+    assert spans == [("a", 0, 20), ("a", 20, 30)]
+
+
 def test_programs_run_on_all_devices_at_once_take_no_batch_of_matrices(tmp_path):
     """The engine and diffrax programs run on every device at once, so they must hold
     no batched LAPACK call (`helpers.batched_lapack_calls`: one can hang XLA's CPU

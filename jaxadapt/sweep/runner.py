@@ -26,7 +26,9 @@ makes a sample's row bitwise the same for any chunk size and device count.
 
 import concurrent.futures
 import functools
+import importlib
 import os
+import threading
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -176,20 +178,38 @@ class Runner:
         self._engines = {}
         self._replicated = {}
         self._drawn_case, self._drawn = None, {}
+        self._draw_programs = {}
         for case in spec.cases:
             for controller in spec.controllers:
                 design = controller_design(case.scenario.design, controller)
                 self._replicated[case.name, controller] = jax.device_put((design, jnp.asarray(case.scenario.ts)), rep)
 
-    def _sampler(self, case: Case) -> Callable:
+    def _draw_args(self, case: Case) -> tuple[tuple, dict]:
         sc = case.scenario
         at_rest = isinstance(sc.config["observer"]["x_hat_init"], str)
+        return (case.sampler, sc.plant, sc.initial, sc.nominal, sc.design.A, sc.design.C), {
+            "seed": self.spec.seed,
+            "at_rest": at_rest,
+        }
 
-        def fn(idx):
-            args = (case.sampler, sc.plant, sc.initial, sc.nominal, sc.design.A, sc.design.C, idx)
-            return _draw(*args, seed=self.spec.seed, at_rest=at_rest)
+    def _sampler(self, case: Case) -> Callable:
+        args, static = self._draw_args(case)
+        return lambda idx: _draw(*args, idx, **static)
 
-        return fn
+    def _draw_program(self, case: Case) -> Callable:
+        """`_sampler(case)` compiled ahead of time for a block of `lanes`, one program
+        for every case of the same shapes, so that it can compile in a pool thread."""
+        args, static = self._draw_args(case)
+        key = (
+            jax.tree_util.tree_structure(args),
+            *[jax.typeof(x) for x in jax.tree_util.tree_leaves(args)],
+            *static.items(),
+        )
+        if key not in self._draw_programs:
+            shape = jax.ShapeDtypeStruct((self.spec.lanes,), np.asarray(0).dtype)
+            self._draw_programs[key] = _draw.lower(*args, shape, **static).compile()
+        compiled = self._draw_programs[key]
+        return lambda idx: compiled(*args, idx)
 
     def draw(self, case: Case, indices) -> Drawn:
         """Samples `indices` of `case`, drawn `lanes` at a time (a fixed compiled batch).
@@ -200,7 +220,7 @@ class Runner:
             self._drawn_case, self._drawn = case.name, {}
         if (key := indices.tobytes()) in self._drawn:
             return self._drawn[key]
-        fn, lanes = self._sampler(case), self.spec.lanes
+        fn, lanes = self._draw_program(case), self.spec.lanes
         padded = np.concatenate([indices, np.repeat(indices[-1:], (-len(indices)) % lanes)])
         parts = [jax.device_get(fn(jnp.asarray(padded[i : i + lanes]))) for i in range(0, len(padded), lanes)]
         drawn = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[: len(indices)], *parts)
@@ -295,14 +315,20 @@ class Runner:
         values = tuple(jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=rep) for v in map(jnp.asarray, values))
         return lowered_program(program, (*shapes, jax.ShapeDtypeStruct((d,), np.int32, sharding=batch), values), key)
 
-    def prepare(self, units) -> None:
+    def prepare(self, units, draws=()) -> None:
         """Compile the engine programs of `units` ((case, controller) pairs) before the
         first chunk: each is lowered (or loaded, `engine_lowered`) while the one before
         compiles, and the compiles run side by side, so that on a cold cache they share
-        the machine's cores. The samplers compile and run meanwhile, in this thread."""
+        the machine's cores. The samplers compile first, and `draws` ((case, indices)
+        pairs, kept for the chunks: `draw`) are drawn meanwhile, in this thread."""
         futures = {}
-        pool = concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(len(units), os.cpu_count() or 1)))
+        cases = {case.name: case for case, _ in units}.values()
+        workers = max(1, min(len(units), os.cpu_count() or 1)) + len(cases)
+        pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers)
         try:
+            # the samplers compile first, beside the engine programs' traces (compiling
+            # runs no program, so it is safe in a pool thread)
+            samplers = [pool.submit(self._draw_program, case) for case in cases]
             for case, controller in units:
                 program = self.engine_program(case, controller)[0]
                 if program not in self._compiled and program not in futures:
@@ -310,8 +336,10 @@ class Runner:
             # the draws run here, one at a time, never beside another program: they solve
             # batches of matrices, and two such programs at once can hang XLA's CPU
             # client (benchmarks/repro_thread_deadlock.py)
-            for case in {case.name: case for case, _ in units}.values():
-                self.draw(case, [0])
+            for f in samplers:
+                f.result()
+            for case, indices in draws:
+                self.draw(case, indices)
             self._compiled.update({program: f.result() for program, f in futures.items()})
         finally:  # interrupted: do not wait for the compiles
             pool.shutdown(wait=False, cancel_futures=True)
@@ -385,6 +413,17 @@ def _even(run, capacity: int):
     return [[item] for item in run]
 
 
+def _first_draws(groups) -> list:
+    """The first case's samples as its calls will ask for them (as many as `Runner.draw`
+    keeps), to be drawn while the programs compile."""
+    spans = {}
+    for group in groups:
+        case, begin, end = group[0][0], group[0][3], group[-1][4]
+        if case.name == groups[0][0][0].name and sum(spans.values()) + end - begin <= KEEP_DRAWN:
+            spans.setdefault((begin, end), end - begin)
+    return [(groups[0][0][0], np.arange(begin, end)) for begin, end in spans]
+
+
 def run_sweep(
     spec: SweepSpec, out, *, resume: bool = False, devices=None, progress: bool = True, plots: bool = True
 ) -> dict:
@@ -417,13 +456,17 @@ def run_sweep(
         dynamic_ncols=True,
         smoothing=0.1,
     )
+    importer = threading.Thread(target=importlib.import_module, args=(f"{__package__}.plots",), daemon=True)
+    if plots:  # matplotlib's import (about 0.7 s) beside the work, not after it
+        importer.start()
     try:
         units = {(case.name, controller): (case, controller) for case, controller, *_ in todo}
+        groups = list(_groups(todo, runner.capacity))
         if units and spec.engine == "unrolled":
             bar.set_postfix_str(f"compiling {len(units)} program(s), or loading them from the cache")
-            runner.prepare(units.values())
+            runner.prepare(units.values(), _first_draws(groups))
             bar.unpause()  # the rate and the time left count the rollouts only
-        for group in _groups(todo, runner.capacity):
+        for group in groups:
             case, controller, first, begin = group[0][:4]
             last, end = group[-1][2], group[-1][4]
             span = f"chunk {first}" if first == last else f"chunks {first}-{last}"
@@ -434,6 +477,8 @@ def run_sweep(
                 store.write_chunk(case.name, controller, k, jax.tree_util.tree_map(lambda x: x[part], rows))
     finally:
         bar.close()
+        if importer.is_alive():  # never left importing while the process exits
+            importer.join()
     if spec.trajectories:
         for case, controller in spec.units():
             if not store.trajectory_path(case.name, controller).exists():
