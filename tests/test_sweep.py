@@ -373,6 +373,26 @@ def test_a_diffrax_sweep_resumes_only_at_its_vector_width(tmp_path, monkeypatch)
             Store(out, load_spec(path), resume=True)
 
 
+def test_a_resume_on_another_machine_says_so_and_records_it(tmp_path, monkeypatch, capsys):
+    """The manifest records the CPU and the other XLA_FLAGS (`store.host`); a resume
+    under others goes on (the rows agree but for their last bits), says what changed
+    and adds the new host to the manifest's `resumed_on`; a resume on the same host is
+    silent about it."""
+    path = write_sweep(tmp_path, 4)
+    out = tmp_path / "out"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    Store(out, load_spec(path))
+    first = json.loads((out / "manifest.json").read_text())["host"]
+    assert first["xla_flags"] == [] and first["cpu"]
+    Store(out, load_spec(path), resume=True)
+    assert "another machine" not in capsys.readouterr().err
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=true")
+    Store(out, load_spec(path), resume=True)
+    assert "xla_flags [] -> ['--xla_cpu_enable_fast_math=true']" in capsys.readouterr().err
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["host"] == first and manifest["resumed_on"][-1]["xla_flags"] == ["--xla_cpu_enable_fast_math=true"]
+
+
 def test_a_comment_edit_does_not_block_a_resume(tmp_path, capsys):
     """A sweep file or base scenario whose text changed but whose table did not (a
     comment, the layout) resumes, and says so once; a changed value is refused."""

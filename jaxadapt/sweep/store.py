@@ -22,6 +22,7 @@ import io
 import json
 import math
 import os
+import platform
 import sys
 from pathlib import Path
 
@@ -91,6 +92,27 @@ def vector_width() -> str:
     return width
 
 
+def host() -> dict:
+    """What besides the sweep decides a row's last bits: the CPU (its model and vector
+    instruction sets) and `XLA_FLAGS` other than the device count and the vector width
+    (recorded on their own)."""
+    cpu, isa = platform.machine(), []
+    try:
+        info = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        info = []
+    for line in info:
+        key, _, value = (part.strip() for part in line.partition(":"))
+        if key == "model name":
+            cpu = value
+        elif key == "flags":
+            isa = [f for f in ("avx512f", "avx2", "fma") if f in value.split()]
+            break
+    own = ("--xla_force_host_platform_device_count=", "--xla_cpu_prefer_vector_width=")
+    flags = sorted(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(own))
+    return {"cpu": cpu, "isa": isa, "xla_flags": flags}
+
+
 def manifest_for(spec: SweepSpec) -> dict:
     return {
         "format": FORMAT,
@@ -106,6 +128,7 @@ def manifest_for(spec: SweepSpec) -> dict:
         "lanes": spec.lanes,
         "engine": spec.engine,
         "vector_width": vector_width(),
+        "host": host(),
         "units": [
             {"case": c.name, "controller": k, "n": c.n, "chunks": math.ceil(c.n / spec.chunk)} for c, k in spec.units()
         ],
@@ -282,6 +305,17 @@ class Store:
                 "path's rows differ in their last bits between widths. Resume with the XLA_FLAGS of the first run "
                 "(--xla_cpu_prefer_vector_width), or run into another --out folder"
             )
+        if isinstance(have.get("host"), dict) and have["host"] != want["host"]:
+            changed = ", ".join(
+                f"{k} {have['host'].get(k)} -> {v}" for k, v in want["host"].items() if have["host"].get(k) != v
+            )
+            self._log(
+                f"resuming {self.out} on another machine or under other XLA_FLAGS ({changed}): the rows "
+                "computed now may differ from the earlier ones in their last bits; the manifest records both"
+            )
+            if self.writer:
+                have["resumed_on"] = [*have.get("resumed_on", []), want["host"]]
+                _write_json(self.out / MANIFEST, have)
         files = have.setdefault("files", {})
         if files == want["files"]:
             return
