@@ -7,6 +7,8 @@ the traceback).
 
 import argparse
 import gc
+import importlib.util
+import mmap
 import os
 import signal
 import sys
@@ -107,6 +109,8 @@ def _host_devices(args) -> str | None:
     for flag in os.environ.get("XLA_FLAGS", "").split():
         if flag.startswith("-") and not flag.startswith("--xla_"):  # not checked: a quoted value's words
             return f"XLA_FLAGS: {flag!r} is not an XLA flag (they read --xla_NAME=VALUE)"
+    if name := _unknown_xla_flag(os.environ.get("XLA_FLAGS", "").split()):
+        return f"XLA_FLAGS: --{name} is not a flag of this jaxlib's XLA (a misspelt or retired name?)"
     if args.command not in ("sweep", "tune"):
         return None
     cores = os.cpu_count() or 1
@@ -118,6 +122,29 @@ def _host_devices(args) -> str | None:
         return None  # the user's own setting
     os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={min(n or cores, cores)}".strip()
     return None
+
+
+#: the flags the command sets itself
+_OWN_XLA_FLAGS = ("xla_force_host_platform_device_count", "xla_cpu_prefer_vector_width")
+
+
+def _unknown_xla_flag(flags: list[str]) -> str | None:
+    """The first `--xla_NAME` of `flags` that this jaxlib does not define (XLA aborts
+    on one at start-up, with its own log line), or None. XLA registers each flag by
+    its name, a string constant of jaxlib's library, which is searched (memory-mapped,
+    about 0.2 s) only for names the command does not set itself; None too where the
+    library cannot be found or read."""
+    names = [f[2:].split("=", 1)[0] for f in flags if f.startswith("--xla_")]
+    names = [n for n in dict.fromkeys(names) if n not in _OWN_XLA_FLAGS]
+    spec = importlib.util.find_spec("jaxlib") if names else None
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    try:
+        with open(os.path.join(spec.submodule_search_locations[0], "libjax_common.so"), "rb") as f:
+            with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as library:
+                return next((n for n in names if library.find(b"\0" + n.encode() + b"\0") < 0), None)
+    except (OSError, ValueError):
+        return None
 
 
 def _wide_vectors(args) -> None:

@@ -339,6 +339,24 @@ def test_a_flag_that_is_no_xla_flag_is_refused(command, tmp_path, monkeypatch, c
     assert not (tmp_path / "r.npz").exists() and not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("command", ["simulate s.toml --out r.npz", "sweep sweep.toml --out o"])
+def test_an_xla_flag_this_xla_does_not_know_is_refused(command, tmp_path, monkeypatch, capsys):
+    """A misspelt --xla_ flag, on which XLA would abort at start-up with its own log
+    line, is named before jax starts, and nothing is written; known flags pass."""
+    from jaxadapt.cli import _unknown_xla_flag
+
+    assert (
+        _unknown_xla_flag(["--xla_cpu_enable_fast_math=false", "--xla_dump_to=/tmp/d", "--xla_cpu_max_isa=AVX"]) is None
+    )
+    assert _unknown_xla_flag(["--xla_cpu_enable_fast_math=false", "--xla_cpu_fast_math=1"]) == "xla_cpu_fast_math"
+    _setup(tmp_path, {})
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false --xla_cpu_mutli_thread_eigen=false")
+    assert cli.main(command.split()) == 2
+    assert "XLA_FLAGS: --xla_cpu_mutli_thread_eigen is not a flag of this jaxlib's XLA" in capsys.readouterr().err
+    assert not (tmp_path / "r.npz").exists() and not (tmp_path / "o").exists()
+
+
 def test_float32_with_a_tolerance_below_its_precision_warns(tmp_path, monkeypatch, capsys):
     """rtol 1e-8 (the default) in float32 shrinks the steps until max_steps stops a
     run: the scenario says so (a warning, printed and kept in the summaries)."""
