@@ -320,7 +320,8 @@ class Runner:
         first chunk: each is lowered (or loaded, `engine_lowered`) while the one before
         compiles, and the compiles run side by side, so that on a cold cache they share
         the machine's cores. The samplers compile first, and `draws` ((case, indices)
-        pairs, kept for the chunks: `draw`) are drawn meanwhile, in this thread."""
+        pairs, kept for the chunks: `draw`) are drawn meanwhile, in this thread, for
+        as long as a compile runs."""
         futures = {}
         cases = {case.name: case for case, _ in units}.values()
         workers = max(1, min(len(units), os.cpu_count() or 1)) + len(cases)
@@ -339,6 +340,8 @@ class Runner:
             for f in samplers:
                 f.result()
             for case, indices in draws:
+                if all(f.done() for f in futures.values()):
+                    break  # the rest are drawn when their calls come
                 self.draw(case, indices)
             self._compiled.update({program: f.result() for program, f in futures.items()})
         finally:  # interrupted: do not wait for the compiles
