@@ -129,11 +129,13 @@ _OWN_XLA_FLAGS = ("xla_force_host_platform_device_count", "xla_cpu_prefer_vector
 
 
 def _unknown_xla_flag(flags: list[str]) -> str | None:
-    """The first `--xla_NAME` of `flags` that this jaxlib does not define (XLA aborts
-    on one at start-up, with its own log line), or None. XLA registers each flag by
-    its name, a string constant of jaxlib's library, which is searched (memory-mapped,
-    about 0.2 s) only for names the command does not set itself; None too where the
-    library cannot be found or read."""
+    """The first `--xla_NAME` of `flags` whose name appears nowhere in this jaxlib
+    (XLA aborts on an unknown flag at start-up, with its own log line), or None.
+    Every flag's name is a string constant of jaxlib's library, which is searched
+    (memory-mapped, about 0.2 s) only for names the command does not set itself; None
+    too where the library cannot be found or read. Lenient: a name the library holds
+    for another purpose (a field of XLA's options that is no flag, such as
+    xla_cpu_disable_slp_vectorizer) passes, and XLA's own check still stops it."""
     names = [f[2:].split("=", 1)[0] for f in flags if f.startswith("--xla_")]
     names = [n for n in dict.fromkeys(names) if n not in _OWN_XLA_FLAGS]
     spec = importlib.util.find_spec("jaxlib") if names else None
