@@ -328,21 +328,17 @@ def test_empty_out_is_refused(command, tmp_path, monkeypatch, capsys):
 
 
 @pytest.mark.parametrize("command", ["simulate s.toml --out r.npz", "sweep sweep.toml --out o"])
-def test_a_flag_that_is_no_xla_flag_is_refused(command, tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize(
+    "flag, message",
+    [
+        ("--foo", "XLA_FLAGS: '--foo' is not an XLA flag"),
+        ("--xla_cpu_mutli_thread_eigen=false", "XLA_FLAGS: --xla_cpu_mutli_thread_eigen is not a flag of this jaxlib"),
+    ],
+)
+def test_a_flag_that_is_no_xla_flag_is_refused(command, flag, message, tmp_path, monkeypatch, capsys):
     """XLA aborts on an unknown XLA_FLAGS entry with its own log line; one that is not
-    even spelt as an XLA flag is named before jax starts, and nothing is written."""
-    _setup(tmp_path, {})
-    monkeypatch.chdir(tmp_path)
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false --foo")
-    assert cli.main(command.split()) == 2
-    assert "XLA_FLAGS: '--foo' is not an XLA flag" in capsys.readouterr().err
-    assert not (tmp_path / "r.npz").exists() and not (tmp_path / "o").exists()
-
-
-@pytest.mark.parametrize("command", ["simulate s.toml --out r.npz", "sweep sweep.toml --out o"])
-def test_an_xla_flag_this_xla_does_not_know_is_refused(command, tmp_path, monkeypatch, capsys):
-    """A misspelt --xla_ flag, on which XLA would abort at start-up with its own log
-    line, is named before jax starts, and nothing is written; known flags pass."""
+    even spelt as an XLA flag, or a misspelt --xla_ name, is named before jax starts,
+    and nothing is written; known flags pass."""
     from jaxadapt.cli import _unknown_xla_flag
 
     assert (
@@ -351,9 +347,9 @@ def test_an_xla_flag_this_xla_does_not_know_is_refused(command, tmp_path, monkey
     assert _unknown_xla_flag(["--xla_cpu_enable_fast_math=false", "--xla_cpu_fast_math=1"]) == "xla_cpu_fast_math"
     _setup(tmp_path, {})
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false --xla_cpu_mutli_thread_eigen=false")
+    monkeypatch.setenv("XLA_FLAGS", f"--xla_cpu_multi_thread_eigen=false {flag}")
     assert cli.main(command.split()) == 2
-    assert "XLA_FLAGS: --xla_cpu_mutli_thread_eigen is not a flag of this jaxlib's XLA" in capsys.readouterr().err
+    assert message in capsys.readouterr().err
     assert not (tmp_path / "r.npz").exists() and not (tmp_path / "o").exists()
 
 
