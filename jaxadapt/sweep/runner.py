@@ -26,9 +26,7 @@ makes a sample's row bitwise the same for any chunk size and device count.
 
 import concurrent.futures
 import functools
-import importlib
 import os
-import threading
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -459,9 +457,6 @@ def run_sweep(
         dynamic_ncols=True,
         smoothing=0.1,
     )
-    importer = threading.Thread(target=importlib.import_module, args=(f"{__package__}.plots",), daemon=True)
-    if plots:  # matplotlib's import (about 0.7 s) beside the work, not after it
-        importer.start()
     try:
         units = {(case.name, controller): (case, controller) for case, controller, *_ in todo}
         groups = list(_groups(todo, runner.capacity))
@@ -480,8 +475,6 @@ def run_sweep(
                 store.write_chunk(case.name, controller, k, jax.tree_util.tree_map(lambda x: x[part], rows))
     finally:
         bar.close()
-        if importer.is_alive():  # never left importing while the process exits
-            importer.join()
     if spec.trajectories:
         for case, controller in spec.units():
             if not store.trajectory_path(case.name, controller).exists():
