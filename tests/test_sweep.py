@@ -169,6 +169,22 @@ def test_the_first_cases_calls_are_drawn_while_the_programs_compile(monkeypatch)
     assert spans == [("a", 0, 20), ("a", 20, 30)]
 
 
+def test_cases_of_the_same_shapes_compile_one_sampler(monkeypatch):
+    """`Runner.prepare` compiles one sampler program per distinct `_draw_key`: the
+    basin sweep's two cases share one (not two compiles side by side at start-up),
+    random_init's eight, whose spreads differ, are eight."""
+    from types import SimpleNamespace
+
+    for name, programs in (("basin", 1), ("random_init", 8)):
+        spec = load_spec(REPO / "sweeps" / f"{name}.toml")
+        runner, compiled = Runner(spec), []
+        monkeypatch.setattr(runner, "engine_program", lambda *_: (None, None, ()))
+        monkeypatch.setattr(runner, "engine_lowered", lambda *_: SimpleNamespace(compile=lambda: None))
+        monkeypatch.setattr(runner, "_draw_program", lambda case, compiled=compiled: compiled.append(case.name))
+        runner.prepare([(case, "adaptive") for case in spec.cases])
+        assert len(compiled) == programs and compiled[0] == spec.cases[0].name
+
+
 def test_programs_run_on_all_devices_at_once_take_no_batch_of_matrices(tmp_path):
     """The engine and diffrax programs run on every device at once, so they must hold
     no batched LAPACK call (`helpers.batched_lapack_calls`: one can hang XLA's CPU

@@ -194,16 +194,21 @@ class Runner:
         args, static = self._draw_args(case)
         return lambda idx: _draw(*args, idx, **static)
 
-    def _draw_program(self, case: Case) -> Callable:
-        """`_sampler(case)` compiled ahead of time for a block of `lanes`, one program
-        for every case of the same shapes, so that it can compile in a pool thread."""
+    def _draw_key(self, case: Case) -> tuple:
+        """What the compiled sampler of `case` depends on: cases with equal keys share one."""
         args, static = self._draw_args(case)
-        key = (
+        return (
             jax.tree_util.tree_structure(args),
             *[jax.typeof(x) for x in jax.tree_util.tree_leaves(args)],
             *static.items(),
         )
-        if key not in self._draw_programs:
+
+    def _draw_program(self, case: Case) -> Callable:
+        """`_sampler(case)` compiled ahead of time for a block of `lanes`, one program
+        for every case of the same shapes (`_draw_key`), so that it can compile in a
+        pool thread."""
+        args, static = self._draw_args(case)
+        if (key := self._draw_key(case)) not in self._draw_programs:
             shape = jax.ShapeDtypeStruct((self.spec.lanes,), np.asarray(0).dtype)
             self._draw_programs[key] = _draw.lower(*args, shape, **static).compile()
         compiled = self._draw_programs[key]
@@ -321,13 +326,15 @@ class Runner:
         pairs, kept for the chunks: `draw`) are drawn meanwhile, in this thread, for
         as long as a compile runs."""
         futures = {}
-        cases = {case.name: case for case, _ in units}.values()
-        workers = max(1, min(len(units), os.cpu_count() or 1)) + len(cases)
+        firsts = {}  # a case per distinct sampler program: cases of the same shapes share one
+        for case, _ in units:
+            firsts.setdefault(self._draw_key(case), case)
+        workers = max(1, min(len(units), os.cpu_count() or 1)) + len(firsts)
         pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers)
         try:
             # the samplers compile first, beside the engine programs' traces (compiling
             # runs no program, so it is safe in a pool thread)
-            samplers = [pool.submit(self._draw_program, case) for case in cases]
+            samplers = [pool.submit(self._draw_program, case) for case in firsts.values()]
             for case, controller in units:
                 program = self.engine_program(case, controller)[0]
                 if program not in self._compiled and program not in futures:
