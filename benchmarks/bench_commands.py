@@ -138,7 +138,8 @@ def bench_sweeps(quick: bool, diffrax_n: int | None, work: Path) -> dict:
     return out
 
 
-#: alternating timed runs of each engine in the metrics section
+#: alternating timed runs of each engine in the metrics section, of the forward loss
+#: and the gradient in the gradient section
 ROUNDS = 3
 
 
@@ -213,6 +214,7 @@ def bench_gradient(quick: bool) -> dict:
     import equinox as eqx
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
     from jaxadapt.tune.config import load_problem
     from jaxadapt.tune.objective import batch_loss, make_batch
@@ -230,19 +232,29 @@ def bench_gradient(quick: bool) -> dict:
         return batch_loss(eqx.combine(p, static), batch, ts, integ, problem.objective)[0]
 
     out = {"N": N, "t1": float(ts[-1]), "integrator": f"{integ.solver} dt = {integ.dt}, {integ.batching}"}
-    for name, fn in (
-        ("forward", lambda: forward(params)),
-        ("gradient", lambda: loss_and_grad(params, static, batch, ts, integ, problem.objective)),
-    ):
+    fns = {
+        "forward": lambda: forward(params),
+        "gradient": lambda: loss_and_grad(params, static, batch, ts, integ, problem.objective),
+    }
+    first = {}
+    for name, fn in fns.items():  # the first call compiles
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        out[f"{name}_s"] = time.perf_counter() - t0
-        out[f"{name}_compile_s"] = first - out[f"{name}_s"]
+        first[name] = time.perf_counter() - t0
         out[f"{name}_peak_rss_mb"] = peak_rss_mb()
-        print(name, f"{out[f'{name}_s']:.2f} s (compile {out[f'{name}_compile_s']:.1f} s)", flush=True)
+    # then the two alternately, ROUNDS times each: the machine's speed drifts
+    for name in fns:
+        out[f"{name}_runs_s"] = []
+    for _ in range(ROUNDS):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            out[f"{name}_runs_s"].append(time.perf_counter() - t0)
+    for name in fns:
+        out[f"{name}_s"] = float(np.median(out[f"{name}_runs_s"]))
+        out[f"{name}_compile_s"] = first[name] - out[f"{name}_s"]
+        runs = ", ".join(f"{t:.2f}" for t in out[f"{name}_runs_s"])
+        print(name, f"median {out[f'{name}_s']:.2f} s of {runs} (compile {out[f'{name}_compile_s']:.1f} s)", flush=True)
     out["ratio"] = out["gradient_s"] / out["forward_s"]
     return out
 
@@ -346,6 +358,10 @@ def bench_tune_before(work: Path) -> dict | None:
     return out
 
 
+def _span(seconds) -> str:
+    return f"{min(seconds):.2f}-{max(seconds):.2f} s"
+
+
 def markdown(res: dict) -> str:
     s = res["sweep"]
     lines = [
@@ -413,8 +429,9 @@ def markdown(res: dict) -> str:
     lines += [
         "## One tuning gradient",
         "",
-        f"{g['N']} rollouts of {g['t1']:g} s ({g['integrator']}): forward {g['forward_s']:.2f} s, gradient "
-        f"{g['gradient_s']:.2f} s, ratio {g['ratio']:.2f} (target 5). Compile: forward {g['forward_compile_s']:.0f} s, "
+        f"{g['N']} rollouts of {g['t1']:g} s ({g['integrator']}), the medians of {len(g['gradient_runs_s'])} calls "
+        f"each, alternately: forward {g['forward_s']:.2f} s ({_span(g['forward_runs_s'])}), gradient "
+        f"{g['gradient_s']:.2f} s ({_span(g['gradient_runs_s'])}), ratio {g['ratio']:.2f} (target 5). Compile: forward {g['forward_compile_s']:.0f} s, "
         f"gradient {g['gradient_compile_s']:.0f} s. Peak RSS after the gradient: {g['gradient_peak_rss_mb']:.0f} MB.",
         "",
     ]
