@@ -14,6 +14,7 @@ import signal
 import sys
 
 from .errors import describe
+from .machine import OWN_XLA_FLAGS, cpu
 
 
 def _warn(scenario_warnings):
@@ -124,10 +125,6 @@ def _host_devices(args) -> str | None:
     return None
 
 
-#: the flags the command sets itself
-_OWN_XLA_FLAGS = ("xla_force_host_platform_device_count", "xla_cpu_prefer_vector_width")
-
-
 def _unknown_xla_flag(flags: list[str]) -> str | None:
     """The first `--xla_NAME` of `flags` whose name appears nowhere in this jaxlib
     (XLA aborts on an unknown flag at start-up, with its own log line), or None.
@@ -137,7 +134,7 @@ def _unknown_xla_flag(flags: list[str]) -> str | None:
     for another purpose (a field of XLA's options that is no flag, such as
     xla_cpu_disable_slp_vectorizer) passes, and XLA's own check still stops it."""
     names = [f[2:].split("=", 1)[0] for f in flags if f.startswith("--xla_")]
-    names = [n for n in dict.fromkeys(names) if n not in _OWN_XLA_FLAGS]
+    names = [n for n in dict.fromkeys(names) if n not in OWN_XLA_FLAGS]
     spec = importlib.util.find_spec("jaxlib") if names else None
     if spec is None or not spec.submodule_search_locations:
         return None
@@ -163,11 +160,7 @@ def _wide_vectors(args) -> None:
 
 
 def _avx512() -> bool:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return any(line.startswith("flags") and " avx512f" in line for line in f)
-    except OSError:  # not Linux
-        return False
+    return "avx512f" in cpu()[1]
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -35,7 +35,7 @@ from jaxadapt.sweep import (
     sample_scenario_toml,
     wilson,
 )
-from jaxadapt.sweep.runner import _program
+from jaxadapt.sweep.runner import _draw, _program
 
 REPO = Path(__file__).resolve().parents[1]
 FIG5 = REPO / "jaxadapt" / "scenarios" / "fig5.toml"
@@ -192,7 +192,8 @@ def test_programs_run_on_all_devices_at_once_take_no_batch_of_matrices(tmp_path)
     spec = load_spec(write_sweep(tmp_path, chunk=9))
     runner, case = Runner(spec), spec.cases[0]
     assert batched_lapack_calls(runner.engine_lowered(case, "adaptive")) == []
-    assert batched_lapack_calls(jax.jit(runner._sampler(case)).lower(np.zeros(spec.lanes, np.asarray(0).dtype)))
+    args, static = runner._draw_args(case)
+    assert batched_lapack_calls(_draw.lower(*args, runner._index_block, **static))
     drawn = runner.draw(case, np.arange(runner.block))
     design, ts = runner._replicated[case.name, "adaptive"]
     program = _program(case.scenario.integrator, runner.mesh)

@@ -190,9 +190,10 @@ class Runner:
             "at_rest": at_rest,
         }
 
-    def _sampler(self, case: Case) -> Callable:
-        args, static = self._draw_args(case)
-        return lambda idx: _draw(*args, idx, **static)
+    @property
+    def _index_block(self) -> jax.ShapeDtypeStruct:
+        """A block of `lanes` sample indices, as the sampler's program takes them."""
+        return jax.ShapeDtypeStruct((self.spec.lanes,), np.asarray(0).dtype)
 
     def _draw_key(self, case: Case) -> tuple:
         """What the compiled sampler of `case` depends on: cases with equal keys share one."""
@@ -204,13 +205,12 @@ class Runner:
         )
 
     def _draw_program(self, case: Case) -> Callable:
-        """`_sampler(case)` compiled ahead of time for a block of `lanes`, one program
+        """`_draw` for `case` compiled ahead of time for a block of `lanes`, one program
         for every case of the same shapes (`_draw_key`), so that it can compile in a
         pool thread."""
         args, static = self._draw_args(case)
         if (key := self._draw_key(case)) not in self._draw_programs:
-            shape = jax.ShapeDtypeStruct((self.spec.lanes,), np.asarray(0).dtype)
-            self._draw_programs[key] = _draw.lower(*args, shape, **static).compile()
+            self._draw_programs[key] = _draw.lower(*args, self._index_block, **static).compile()
         compiled = self._draw_programs[key]
         return lambda idx: compiled(*args, idx)
 
@@ -310,7 +310,8 @@ class Runner:
         program, key, values = self.engine_program(case, controller)
         d, q = len(self.devices), self.device_block
         batch, rep = NamedSharding(self.mesh, PartitionSpec(AXIS)), NamedSharding(self.mesh, PartitionSpec())
-        one = jax.eval_shape(self._sampler(case), np.zeros(self.spec.lanes, np.asarray(0).dtype))  # shapes only
+        args, static = self._draw_args(case)
+        one = _draw.eval_shape(*args, self._index_block, **static)  # shapes only
         shapes = jax.tree_util.tree_map(
             lambda x: jax.ShapeDtypeStruct((d * q, *x.shape[1:]), x.dtype, sharding=batch),
             (one.plant, one.initial, one.truth),

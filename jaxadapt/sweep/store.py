@@ -22,7 +22,6 @@ import io
 import json
 import math
 import os
-import platform
 import sys
 from pathlib import Path
 
@@ -32,6 +31,7 @@ import numpy as np
 from .. import __version__
 from ..errors import ResumeError
 from ..files import atomic_write, npz_bytes, remove_stale_temporaries, sha256_file, write_bytes
+from ..machine import cpu, other_xla_flags
 from ..metrics import Summary
 from .spec import SweepSpec
 
@@ -96,21 +96,8 @@ def host() -> dict:
     """What besides the sweep decides a row's last bits: the CPU (its model and vector
     instruction sets) and `XLA_FLAGS` other than the device count and the vector width
     (recorded on their own)."""
-    cpu, isa = platform.machine(), []
-    try:
-        info = Path("/proc/cpuinfo").read_text().splitlines()
-    except OSError:
-        info = []
-    for line in info:
-        key, _, value = (part.strip() for part in line.partition(":"))
-        if key == "model name":
-            cpu = value
-        elif key == "flags":
-            isa = [f for f in ("avx512f", "avx2", "fma") if f in value.split()]
-            break
-    own = ("--xla_force_host_platform_device_count=", "--xla_cpu_prefer_vector_width=")
-    flags = sorted(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith(own))
-    return {"cpu": cpu, "isa": isa, "xla_flags": flags}
+    model, flags = cpu()
+    return {"cpu": model, "isa": [f for f in ("avx512f", "avx2", "fma") if f in flags], "xla_flags": other_xla_flags()}
 
 
 def manifest_for(spec: SweepSpec) -> dict:
