@@ -28,9 +28,9 @@ gives 0, not NaN); everything else is the same arithmetic, summed in index order
 `concatenate`, `stack`, `split`, `iota`, `optimization_barrier` (a fusion boundary:
 the rows are materialised), `scan` (unrolled: `jnp.polyval` uses it), and nested
 `jit` / `custom_jvp_call` / `custom_vjp_call` / `checkpoint` (evaluated through
-their bodies). Anything else
-(control flow, gathers) raises `NotImplementedError` naming the primitive: use the
-plain vmapped function there.
+their bodies). Anything else (control flow, gathers, `jnp.linalg`) runs as itself on
+its operands stacked batch-last, vmapped over the lanes (a LAPACK call one lane at a
+time, `_calls_lapack`): slower than unrolled arithmetic, but whatever jax can vmap runs.
 """
 
 from collections.abc import Callable, Sequence
@@ -368,10 +368,8 @@ def _rule(eqn, ins):
     if name == "slice":
         strides = p["strides"] or (1,) * x.ndim
         return [x[tuple(slice(a, b, s) for a, b, s in zip(p["start_indices"], p["limit_indices"], strides))]]
-    if name == "dynamic_slice":
+    if name == "dynamic_slice" and all(_is_const(s[()]) for s in ins[1 : 1 + x.ndim]):
         starts = ins[1 : 1 + x.ndim]
-        if not all(s.shape == () and _is_const(s[()]) for s in starts):
-            raise NotImplementedError("unroll: dynamic_slice needs indices known at trace time")
         idx = [min(max(int(s[()]), 0), d - k) for s, d, k in zip(starts, x.shape, p["slice_sizes"])]
         return [x[tuple(slice(i, i + k) for i, k in zip(idx, p["slice_sizes"]))]]
     if name == "optimization_barrier":
@@ -396,7 +394,61 @@ def _rule(eqn, ins):
         return [_reduce(x, tuple(p["axes"]), _sum, dtype)]
     if name in _REDUCTIONS:
         return [_reduce(x, tuple(p["axes"]), _combine_with(_REDUCTIONS[name]), dtype)]
-    raise NotImplementedError(f"unroll: primitive {name!r} is not supported; use the plain vmapped function")
+    return _vmapped(eqn, ins)
+
+
+def _vmapped(eqn, ins):
+    """Any other primitive (control flow, gathers, linear algebra): its operands stacked
+    into batch-last arrays and the primitive vmapped over the lanes by its own batching
+    rule, its outputs split into entries again. Correct for whatever jax can vmap, at
+    the cost of the stacking; no entry of its outputs is a known constant."""
+    prim = eqn.primitive
+    dtypes = [v.aval.dtype for v in eqn.invars]
+
+    def bind(*xs):
+        out = prim.bind(*xs, **eqn.params)
+        return list(out) if prim.multiple_results else [out]
+
+    traced = [v for x in ins for v in x.reshape(-1) if not _is_const(v)]
+    if not traced:  # every operand known: the outputs are known too
+        with jax.ensure_compile_time_eval():
+            outs = bind(*[x.astype(d) for x, d in zip(ins, dtypes)])
+        return [to_rows(np.asarray(o), False) for o in outs]
+    shape = _shape(traced)
+    if shape == ():
+        return [to_rows(o, False) for o in bind(*[_unbatched(x, d) for x, d in zip(ins, dtypes)])]
+    batched = [any(not _is_const(v) and v.ndim == 1 for v in x.reshape(-1)) for x in ins]
+    args = [from_rows(x, d, shape[0]) if b else _unbatched(x, d) for x, d, b in zip(ins, dtypes, batched)]
+    axes = [-1 if b else None for b in batched]
+    if not _calls_lapack(bind, args, axes):
+        outs = jax.vmap(bind, in_axes=axes, out_axes=-1, axis_size=shape[0])(*args)
+    else:  # one matrix at a time (see `_calls_lapack`)
+
+        def one(lane):
+            it = iter(lane)
+            return bind(*[next(it) if b else a for a, b in zip(args, batched)])
+
+        outs = lax.map(one, [jnp.moveaxis(a, -1, 0) for a, b in zip(args, batched) if b])
+        outs = [jnp.moveaxis(o, 0, -1) for o in outs]
+    return [to_rows(o, True) for o in outs]
+
+
+def _calls_lapack(bind, args, axes) -> bool:
+    """Does the primitive, vmapped, call jaxlib's CPU LAPACK kernels? With a batch of
+    matrices those kernels wait on XLA's intra-op threads for the batch's parts, and a
+    program with such a call, run on several devices at once, can hang
+    (benchmarks/repro_thread_deadlock.py); one matrix at a time is solved in place."""
+    shapes = [
+        jax.ShapeDtypeStruct((*a.shape[:-1], 2) if ax is not None else a.shape, a.dtype) for a, ax in zip(args, axes)
+    ]
+    text = jax.jit(jax.vmap(bind, in_axes=axes, out_axes=-1)).lower(*shapes).as_text()
+    return "custom_call @lapack_" in text
+
+
+def _unbatched(entries: np.ndarray, dtype) -> jax.Array:
+    """An object array of unbatched entries (known or traced) as one array."""
+    flat = [_lift(v, dtype, ()) for v in entries.reshape(-1)]
+    return jnp.stack(flat).reshape(entries.shape) if flat else jnp.zeros(entries.shape, dtype)
 
 
 def evaluate(jaxpr: jcore.Jaxpr, consts: Sequence[np.ndarray], args: Sequence[np.ndarray]) -> list[np.ndarray]:

@@ -5,10 +5,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import paper_scenario, random_linear_design
+from helpers import batched_lapack_calls, paper_scenario, random_linear_design
 
 from jaxadapt import Design, Integrator, initial_state, make_loop, simulate
 from jaxadapt.engine import simulate_batch
+from jaxadapt.plants import TwoLinkArm
 from jaxadapt.sweep.samplers import Sampler, draw_batch
 from jaxadapt.unroll import Unrolled, batch_last
 
@@ -112,12 +113,60 @@ def test_batch_last_layout_and_unbatched_arguments():
     np.testing.assert_allclose(out["s"], ref["s"], rtol=1e-13)
 
 
-def test_unsupported_primitive_is_named():
-    def f(x):
-        return jax.lax.while_loop(lambda v: jnp.sum(v) < 100.0, lambda v: v * 2, x)  # no static length
+@pytest.mark.parametrize(
+    "f",
+    [
+        lambda M, x: jax.lax.while_loop(lambda v: jnp.sum(jnp.abs(v)) < 100.0, lambda v: 2 * v + 1, x),
+        lambda M, x: jax.lax.cond(x[0] > 0, lambda v: M @ v, jnp.sin, x[:2]),
+        lambda M, x: jnp.linalg.solve(jnp.array([[2 + x[0] ** 2, x[1]], [x[1], 3 + x[2] ** 2]]), x[:2]),
+        lambda M, x: x[jnp.argmax(x)] * M[0, jnp.argmin(x) % 2] + jnp.sort(x),
+        lambda M, x: jnp.linalg.inv(M) @ x[:2] + jnp.linalg.det(M + 1),  # shared operands only
+    ],
+    ids=["while", "cond", "solve", "gather", "shared"],
+)
+def test_primitives_without_a_rule_run_vmapped(f):
+    """Control flow, gathers and linear algebra have no unrolled rule: they run as
+    themselves, vmapped over the lanes, and give what the plain vmap gives."""
+    M = jnp.array([[1.5, 0.2], [0.3, 2.0]])
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, 8))  # batch last
+    out = jax.jit(lambda M, x: batch_last(f, (False, True), 8)(M, x))(M, x)
+    ref = jax.vmap(f, in_axes=(None, 1), out_axes=-1)(M, x)
+    np.testing.assert_allclose(out, ref, rtol=1e-13, atol=1e-15)
 
-    with pytest.raises(NotImplementedError, match="while"):
-        batch_last(f, (True,), 4)(jnp.ones((2, 4)))
+
+class SolvedArm(TwoLinkArm):
+    """The paper's arm with its mass matrix D(q) inverted by `jnp.linalg.solve` (an LU
+    with pivoting, which has no unrolled rule); no `kind`, so it is not registered."""
+
+    def vector_field(self, state, u):
+        d11, d12, d22 = self.mass_matrix(state[1])
+        D = jnp.array([[d11, d12], [d12, d22]])
+        r = D @ super().vector_field(state, u)[2:]  # D(q) q'' = r
+        return jnp.concatenate([state[2:], jnp.linalg.solve(D, r)])
+
+
+def test_engine_runs_a_plant_with_a_linear_solve():
+    """A plant whose vector field holds a primitive without an unrolled rule runs on
+    the batch engine, and gives the plain path's rollouts, falls included."""
+    template, plants, state0 = arm_batch(12, "reduced", box=1.3)
+    solved = SolvedArm(L1=plants.L1, L2=plants.L2, M1=plants.M1, M2=plants.M2, g=plants.g)
+    template = eqx.tree_at(lambda lp: lp.plant, template, SolvedArm())
+    integrator = Integrator(solver="rk4", dt=0.01, y_max=1.0)
+    final, status, steps = _rollouts(template, solved, state0, integrator, 2.0)
+    assert 0 < int(jnp.sum(status == 1)) < 12
+    engine = jax.jit(
+        lambda p, s: simulate_batch(
+            eqx.tree_at(lambda lp: lp.plant, template, p), s, 2.0, integrator, loop_axes=_plant_axes(template), lanes=8
+        )
+    )
+    # its LAPACK calls take one matrix at a time: a batch of them can hang XLA's CPU
+    # client when the program runs on several devices at once (helpers.batched_lapack_calls)
+    lowered = engine.lower(solved, state0)
+    assert "custom_call @lapack_dgetrf" in lowered.as_text() and batched_lapack_calls(lowered) == []
+    out = engine(solved, state0)
+    np.testing.assert_array_equal(out.status, status)
+    np.testing.assert_array_equal(out.num_steps, steps)
+    assert relative_error(final, out.final) < 1e-12
 
 
 def test_integrator_rejects_unknown_batching():
