@@ -241,6 +241,32 @@ def read_toml(path, field: str | None = None) -> tuple[dict, str]:
         raise ScenarioError(msg) from None
 
 
+def _check_plant_shapes(plant, shape: tuple, m: int, kind: str) -> None:
+    """The plant's methods give the shapes the closed loop needs, for a state of
+    `shape` and m inputs and outputs: a plant file's mistake named here, not met as a
+    broadcasting error deep inside a trace."""
+    p = shape[0] if len(shape) == 1 else None
+    x, u = jax.ShapeDtypeStruct(shape, float), jax.ShapeDtypeStruct((m,), float)
+    expected = {
+        "vector_field(state, u)": (plant.vector_field, (x, u), [shape]),
+        "output(state)": (plant.output, (x,), [(m,)]),
+        "linearisation()": (plant.linearisation, (), [(p, p), (p, m), (m, p)]),
+    }
+    for name, (method, args, shapes) in expected.items():
+        try:
+            out = jax.eval_shape(method, *args)
+        except Exception as e:  # the plant's own code failed on these shapes
+            raise ScenarioError(
+                f"[plant] kind {kind!r}: {name} fails for a state of shape {shape} and {m} inputs: {e}"
+            ) from None
+        got = [tuple(o.shape) for o in (out if isinstance(out, tuple | list) else [out])]
+        if got != shapes:
+            want = ", ".join(map(str, shapes))
+            raise ScenarioError(
+                f"[plant] kind {kind!r}: {name} gives shape(s) {', '.join(map(str, got))}, expected {want}"
+            )
+
+
 @raises(ScenarioError)
 def load(path) -> Scenario:
     """Read and validate a scenario file."""
@@ -296,6 +322,7 @@ def from_dict(raw: dict) -> Scenario:
     except ValueError as e:
         raise ScenarioError(f"[plant] {e}") from None
     plant_state = np.asarray(cls.initial_state(values), dtype=float)
+    _check_plant_shapes(plant, plant_state.shape, m, kind)
     model = cls.nominal(values, A, C)  # the designer's model (the arm: L = M = 1), or None
     nominal = None if model is None else plant_truth(model, A, C)
     if nominal is not None and not all(np.all(np.isfinite(np.asarray(x))) for x in nominal):

@@ -1,5 +1,7 @@
 """Physics of the arm: energy conservation, and its linearisation in observer coordinates."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -54,3 +56,37 @@ def test_observer_form_reproduces_physical_transfer_matrix(arm):
     np.testing.assert_allclose(B[jnp.array([0, 2])], 0.0, atol=1e-10)
     d11, d12, d22 = arm.mass_matrix(0.0)
     np.testing.assert_allclose(B[jnp.array([1, 3])], jnp.linalg.inv(jnp.array([[d11, d12], [d12, d22]])), rtol=1e-10)
+
+
+class _ShortField(TwoLinkArm):
+    def vector_field(self, state, u):
+        return state[:3]
+
+
+class _WideOutput(TwoLinkArm):
+    def output(self, state):
+        return state
+
+
+class _FailingField(TwoLinkArm):
+    def vector_field(self, state, u):
+        return state + jnp.ones(5)
+
+
+@pytest.mark.parametrize(
+    "plant,words",
+    [
+        (_ShortField(), "vector_field(state, u) gives shape(s) (3,), expected (4,)"),
+        (_WideOutput(), "output(state) gives shape(s) (4,), expected (2,)"),
+        (_FailingField(), "vector_field(state, u) fails for a state of shape (4,) and 2 inputs"),
+    ],
+)
+def test_a_plant_of_the_wrong_shapes_is_named_at_load(plant, words):
+    """A plant file's shape mistake is a scenario error naming the method, not a
+    broadcasting error deep inside the engine's trace."""
+    from jaxadapt.errors import ScenarioError
+    from jaxadapt.scenario import _check_plant_shapes
+
+    _check_plant_shapes(TwoLinkArm(), (4,), 2, "two_link_arm")  # the paper's arm passes
+    with pytest.raises(ScenarioError, match=re.escape(f"[plant] kind 'x': {words}")):
+        _check_plant_shapes(plant, (4,), 2, "x")
