@@ -232,9 +232,9 @@ def main(argv=None) -> int:
 
 
 def console() -> None:
-    """The `jaxadapt` command: `main`, and after an interrupt an exit that does not
-    wait for work in flight in other threads (a compile: waiting delayed the exit,
-    and tearing XLA down beside it aborted the process). Results are written
+    """The `jaxadapt` command: `main`, and after an interrupt or an error an exit that
+    does not wait for work in flight in other threads (a compile: waiting delayed the
+    exit, and tearing XLA down beside it aborted the process). Results are written
     atomically, so nothing half-written is left behind. Once `main` has returned, a
     Ctrl-C ends the process at once (jax's exit handlers would print its traceback)."""
     # tracing allocates millions of short-lived objects beside jax's large heap: rarer
@@ -242,7 +242,7 @@ def console() -> None:
     gc.set_threshold(10_000, 50, 50)
     code = main()
     signal.signal(signal.SIGINT, signal.SIG_DFL)
-    if code == 130:
+    if code != 0:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)

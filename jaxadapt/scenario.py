@@ -241,10 +241,17 @@ def read_toml(path, field: str | None = None) -> tuple[dict, str]:
         raise ScenarioError(msg) from None
 
 
+#: (plant class, state shape, m, leaf shapes) already checked by `_check_plant_shapes`
+_SHAPES_CHECKED: set = set()
+
+
 def _check_plant_shapes(plant, shape: tuple, m: int, kind: str) -> None:
     """The plant's methods give the shapes the closed loop needs, for a state of
     `shape` and m inputs and outputs: a plant file's mistake named here, not met as a
-    broadcasting error deep inside a trace."""
+    broadcasting error deep inside a trace. Checked once per plant class and shapes."""
+    key = (type(plant), shape, m, tuple(np.shape(x) for x in jax.tree_util.tree_leaves(plant)))
+    if key in _SHAPES_CHECKED:
+        return
     p = shape[0] if len(shape) == 1 else None
     x, u = jax.ShapeDtypeStruct(shape, float), jax.ShapeDtypeStruct((m,), float)
     expected = {
@@ -265,6 +272,7 @@ def _check_plant_shapes(plant, shape: tuple, m: int, kind: str) -> None:
             raise ScenarioError(
                 f"[plant] kind {kind!r}: {name} gives shape(s) {', '.join(map(str, got))}, expected {want}"
             )
+    _SHAPES_CHECKED.add(key)
 
 
 @raises(ScenarioError)
