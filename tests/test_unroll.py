@@ -11,7 +11,7 @@ from jaxadapt import Design, Integrator, initial_state, make_loop, simulate
 from jaxadapt.engine import simulate_batch
 from jaxadapt.plants import TwoLinkArm
 from jaxadapt.sweep.samplers import Sampler, draw_batch
-from jaxadapt.unroll import Unrolled, batch_last
+from jaxadapt.unroll import Unrolled, batch_last, batch_last_vjp
 
 pytestmark = pytest.mark.usefixtures("cacheable_programs")  # conftest.py
 
@@ -132,6 +132,26 @@ def test_primitives_without_a_rule_run_vmapped(f):
     out = jax.jit(lambda M, x: batch_last(f, (False, True), 8)(M, x))(M, x)
     ref = jax.vmap(f, in_axes=(None, 1), out_axes=-1)(M, x)
     np.testing.assert_allclose(out, ref, rtol=1e-13, atol=1e-15)
+
+
+def test_primitives_without_a_rule_have_the_plain_gradient():
+    """Reverse mode through the unrolled VJP (`batch_last_vjp`) of a linear solve and a
+    `cond`, which have no unrolled rule, gives the plain vmapped gradient."""
+
+    def f(M, x):
+        v = jnp.linalg.solve(jnp.array([[2 + x[0] ** 2, x[1]], [x[1], 3 + x[2] ** 2]]) + M, x[:2])
+        return jax.lax.cond(v[0] > 0, jnp.sin, jnp.square, v)
+
+    M = jnp.array([[0.5, 0.2], [0.1, 0.3]])
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, 8))
+
+    def loss(batched):
+        return lambda M, x: jnp.sum(jnp.cos(batched(M, x)))
+
+    fast = jax.jit(jax.grad(loss(batch_last_vjp(f, (False, True), 8)), argnums=(0, 1)))(M, x)
+    plain = jax.jit(jax.grad(loss(jax.vmap(f, in_axes=(None, 1), out_axes=-1)), argnums=(0, 1)))(M, x)
+    for a, b in zip(fast, plain):
+        np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-14)
 
 
 class SolvedArm(TwoLinkArm):
