@@ -15,6 +15,7 @@ from .observer import AdaptiveObserver
 from .plants import AbstractPlant
 from .regulator import AdaptiveRegulator
 from .switching import SWITCHES
+from .unroll import calls_lapack
 
 
 class Design(eqx.Module):
@@ -85,6 +86,29 @@ def make_loop(plant: AbstractPlant, design: Design) -> ClosedLoop:
         AdaptiveObserver(d.A, d.C, d.G0, d.gamma_theta, realisation=d.realisation),
         AdaptiveRegulator(d.A_m, d.C, d.gamma_k, d.sigma0, d.K0, d.switch, realisation=d.realisation),
     )
+
+
+def vmap_calls_lapack(plant: AbstractPlant, state_shape: tuple, m: int) -> bool:
+    """Does the vector field of `plant` (a rollout's: its leaves' shapes are read, not
+    their values), vmapped over rollouts of state shape `state_shape` and `m` inputs,
+    call jaxlib's CPU LAPACK kernels (a `jnp.linalg` call)? Then the paths that vmap
+    the plant (`--engine diffrax`, tuning's forward and reverse passes) run one
+    program at a time: a batched LAPACK call in programs run side by side can hang
+    XLA's CPU client (`jaxadapt.unroll.calls_lapack`). Checked once per plant
+    structure and shapes."""
+    leaves, treedef = jax.tree_util.tree_flatten(plant)
+    shapes = tuple((tuple(np.shape(x)), jnp.result_type(x)) for x in leaves)
+    key = (treedef, shapes, tuple(state_shape), int(m))
+    if key not in _VMAP_LAPACK:
+        two = lambda shape, dtype=jnp.result_type(float): jax.ShapeDtypeStruct((2, *shape), dtype)  # noqa: E731
+        batch = jax.tree_util.tree_unflatten(treedef, [two(*sd) for sd in shapes])
+        field = jax.vmap(lambda p, x, u: p.vector_field(x, u))
+        _VMAP_LAPACK[key] = calls_lapack(field, batch, two(state_shape), two((m,)))
+    return _VMAP_LAPACK[key]
+
+
+#: `vmap_calls_lapack`'s answers, per plant structure and shapes
+_VMAP_LAPACK: dict = {}
 
 
 def initial_state(loop: ClosedLoop, init: Initial) -> ClosedLoopState:

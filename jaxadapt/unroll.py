@@ -433,16 +433,23 @@ def _vmapped(eqn, ins):
     return [to_rows(o, True) for o in outs]
 
 
+def calls_lapack(fn: Callable, *args) -> bool:
+    """Does `fn` (jitted, for the shapes of `args`) call jaxlib's CPU LAPACK kernels?
+
+    Given a batch of matrices those kernels wait on XLA's intra-op threads for the
+    batch's parts, and a program with such a call, run on several devices (or from
+    several threads) at once, can hang (benchmarks/repro_thread_deadlock.py); one
+    matrix at a time is solved in place."""
+    shapes = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(np.shape(a), jnp.result_type(a)), args)
+    return "custom_call @lapack_" in jax.jit(fn).lower(*shapes).as_text()
+
+
 def _calls_lapack(bind, args, axes) -> bool:
-    """Does the primitive, vmapped, call jaxlib's CPU LAPACK kernels? With a batch of
-    matrices those kernels wait on XLA's intra-op threads for the batch's parts, and a
-    program with such a call, run on several devices at once, can hang
-    (benchmarks/repro_thread_deadlock.py); one matrix at a time is solved in place."""
+    """Does the primitive, vmapped (over 2 lanes), call LAPACK (`calls_lapack`)?"""
     shapes = [
         jax.ShapeDtypeStruct((*a.shape[:-1], 2) if ax is not None else a.shape, a.dtype) for a, ax in zip(args, axes)
     ]
-    text = jax.jit(jax.vmap(bind, in_axes=axes, out_axes=-1)).lower(*shapes).as_text()
-    return "custom_call @lapack_" in text
+    return calls_lapack(jax.vmap(bind, in_axes=axes, out_axes=-1), *shapes)
 
 
 def _unbatched(entries: np.ndarray, dtype) -> jax.Array:

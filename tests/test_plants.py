@@ -90,3 +90,17 @@ def test_a_plant_of_the_wrong_shapes_is_named_at_load(plant, words):
     _check_plant_shapes(TwoLinkArm(), (4,), 2, "two_link_arm")  # the paper's arm passes
     with pytest.raises(ScenarioError, match=re.escape(f"[plant] kind 'x': {words}")):
         _check_plant_shapes(plant, (4,), 2, "x")
+
+
+def test_a_vector_field_calling_lapack_is_known():
+    """`vmap_calls_lapack` finds a `jnp.linalg` call in a plant's vmapped vector field
+    (then the paths that batch it run one program at a time), and none in the
+    shipped plants'."""
+    from test_unroll import SolvedArm
+
+    from jaxadapt.assemble import vmap_calls_lapack
+    from jaxadapt.plants import ThreeLinkArm
+
+    assert vmap_calls_lapack(SolvedArm(), (4,), 2)
+    assert not vmap_calls_lapack(TwoLinkArm(), (4,), 2)
+    assert not vmap_calls_lapack(ThreeLinkArm(), (6,), 3)

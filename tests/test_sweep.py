@@ -35,7 +35,7 @@ from jaxadapt.sweep import (
     sample_scenario_toml,
     wilson,
 )
-from jaxadapt.sweep.runner import _draw, _program
+from jaxadapt.sweep.runner import _draw, _program, sweep_devices
 
 REPO = Path(__file__).resolve().parents[1]
 FIG5 = REPO / "jaxadapt" / "scenarios" / "fig5.toml"
@@ -200,6 +200,28 @@ def test_programs_run_on_all_devices_at_once_take_no_batch_of_matrices(tmp_path)
     with cacheable_checks():
         lowered = program.lower(*runner._place((drawn.plant, drawn.initial, drawn.truth)), design, ts)
     assert batched_lapack_calls(lowered) == []
+
+
+def test_a_plant_calling_lapack_sweeps_on_one_device_with_diffrax(tmp_path):
+    """`--engine diffrax` vmaps the plant: one whose vector field calls LAPACK
+    (jnp.linalg) then runs on one device, since batched LAPACK calls side by side can
+    hang XLA's CPU client; the default engine solves one matrix at a time and keeps
+    every device."""
+    import dataclasses
+
+    from test_unroll import SolvedArm
+
+    spec = load_spec(write_sweep(tmp_path, chunk=9))
+    solved = dataclasses.replace(
+        spec,
+        cases=tuple(
+            dataclasses.replace(c, scenario=dataclasses.replace(c.scenario, plant=SolvedArm())) for c in spec.cases
+        ),
+    )
+    two = jax.devices() * 2  # the choice only: nothing runs
+    assert len(sweep_devices(solved.with_engine("diffrax"), two)) == 1
+    assert len(sweep_devices(solved, two)) == 2
+    assert len(sweep_devices(spec.with_engine("diffrax"), two)) == 2
 
 
 def test_resume_after_crash_gives_identical_table(reference, tmp_path, monkeypatch):

@@ -218,6 +218,23 @@ def test_block_programs_take_no_batch_of_matrices(problem, batch):
     assert batched_lapack_calls(jax.jit(both).lower(params, split_blocks(batch)[0])) == []
 
 
+def test_a_plant_calling_lapack_tunes_one_program_at_a_time(batch, monkeypatch):
+    """Tuning vmaps the plant: a batch whose plant's vector field calls LAPACK
+    (jnp.linalg) runs its blocks on one place and its forward passes on a one-device
+    mesh (batched LAPACK calls side by side can hang XLA's CPU client); the arm's
+    use them all."""
+    from test_unroll import SolvedArm
+
+    from jaxadapt.tune.objective import batch_mesh, places, serial
+
+    arms = batch.plant
+    solved = batch._replace(plant=SolvedArm(L1=arms.L1, L2=arms.L2, M1=arms.M1, M2=arms.M2, g=arms.g))
+    assert serial(solved) and not serial(batch)
+    monkeypatch.setattr(jax, "devices", lambda *_: [jax.local_devices()[0]] * 2)  # two places, as on 2 cores
+    assert len(places(4)) == 2 and len(places(4, one=True)) == 1
+    assert batch_mesh(512, one=True).size == 1
+
+
 def test_validation_chunks_take_no_batch_of_matrices(problem, monkeypatch):
     """The validation's chunks run on every device at once as well
     (`validate.rollouts`): the same rule for their program (lowered, not run)."""

@@ -11,7 +11,7 @@ def main(args) -> int:
 
     from ..files import check_dir
     from .report import headline
-    from .runner import run_sweep
+    from .runner import run_sweep, sweep_devices
     from .spec import check_engine, check_sweep_memory, load_spec
     from .store import OUTPUT_DIRS, OUTPUT_FILES
 
@@ -27,6 +27,14 @@ def main(args) -> int:
     if getattr(args, "devices", None):
         devices = devices[: args.devices]
     check_engine(spec)
+    if len(safe := sweep_devices(spec, devices)) < len(devices):
+        print(
+            "jaxadapt: note: the plant's vector field calls LAPACK (jnp.linalg), which --engine diffrax batches: "
+            "it runs on one device, since such programs side by side can hang XLA's CPU client "
+            "(the default engine runs it on every core)",
+            file=sys.stderr,
+        )
+        devices = safe
     check_sweep_memory(spec, len(devices))
     for case in spec.cases:
         for w in case.scenario.warnings:

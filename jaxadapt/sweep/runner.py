@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ..assemble import Design, Initial, initial_state, make_loop
+from ..assemble import Design, Initial, initial_state, make_loop, vmap_calls_lapack
 from ..cache import cacheable_checks, lowered_program
 from ..design import plant_truth
 from ..engine import reduce_batch
@@ -160,12 +160,27 @@ def _to_host(tree):
     return jax.tree_util.tree_map(np.asarray, tree)
 
 
+def sweep_devices(spec: SweepSpec, devices=None) -> list:
+    """The devices a sweep runs on: `devices` (default: all), or only the first where
+    `--engine diffrax` vmaps a plant whose vector field calls LAPACK: such programs
+    side by side can hang XLA's CPU client (`jaxadapt.assemble.vmap_calls_lapack`).
+    The rows are the same on any device count."""
+    devices = list(jax.devices() if devices is None else devices)
+    if spec.engine == "diffrax" and len(devices) > 1:
+        for case in spec.cases:
+            sc = case.scenario
+            if vmap_calls_lapack(sc.plant, np.shape(sc.initial.plant), sc.design.C.shape[0]):
+                return devices[:1]
+    return devices
+
+
 class Runner:
-    """Runs chunks of a sweep on `devices` (default: all, `jax.devices()`)."""
+    """Runs chunks of a sweep on `devices` (default: all, `jax.devices()`; one for
+    `sweep_devices`' reason)."""
 
     def __init__(self, spec: SweepSpec, devices=None):
         self.spec = spec
-        self.devices = list(jax.devices() if devices is None else devices)
+        self.devices = sweep_devices(spec, devices)
         self.mesh = Mesh(np.array(self.devices), (AXIS,))
         self.block = spec.lanes * len(self.devices)
         # the engine's per-device queue, fixed (not sized to the chunk or the device

@@ -87,6 +87,7 @@ def _plan(problem) -> str:
 
 
 def main(args) -> int:
+    from ..assemble import vmap_calls_lapack
     from ..files import check_dir
     from .config import load_problem
     from .objective import batch_mesh
@@ -105,10 +106,18 @@ def main(args) -> int:
     for w in problem.base.warnings:
         print(f"jaxadapt: warning: [problem] base: {w}", file=sys.stderr)
     out.mkdir(parents=True, exist_ok=True)
+    base, size = problem.base, problem.config["batch"]["size"]
+    one = vmap_calls_lapack(base.plant, np.shape(base.initial.plant), base.design.C.shape[0])
+    if one and batch_mesh(size).size > 1:
+        print(
+            "jaxadapt: note: the plant's vector field calls LAPACK (jnp.linalg), which tuning batches: its "
+            "rollouts run one program at a time, since such programs side by side can hang XLA's CPU client",
+            file=sys.stderr,
+        )
     print(
         f"tuning {problem.path}: {_plan(problem)}, {problem.config['objective']['t1']:g} s each; "
         f"training {', '.join(problem.config['tunable']['train'])}; "
-        f"{batch_mesh(problem.config['batch']['size']).size} device(s)",
+        f"{batch_mesh(size, one).size} device(s)",
         flush=True,
     )
     if method == "adam":

@@ -41,7 +41,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .._types import Array, Float, Int, Scalar
-from ..assemble import Design, Initial, initial_state, make_loop
+from ..assemble import Design, Initial, initial_state, make_loop, vmap_calls_lapack
 from ..design import Certificate
 from ..engine import AbstractReducer, finish_batch, plant_axes, reduce_batch, simulate_lockstep
 from ..metrics import certificate
@@ -218,30 +218,38 @@ def _blocks(n: int) -> tuple[int, int]:
     return -(-n // nb), nb
 
 
-def batch_mesh(n: int) -> Mesh:
+def serial(batch: Batch) -> bool:
+    """Whether `batch`'s programs run one at a time: its plant's vector field, which
+    tuning vmaps, calls LAPACK (`jaxadapt.assemble.vmap_calls_lapack`)."""
+    like = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(np.shape(x)[1:], jnp.result_type(x)), batch.plant)
+    return vmap_calls_lapack(like, np.shape(batch.initial.plant)[1:], np.shape(batch.K_factor)[1])
+
+
+def batch_mesh(n: int, one: bool = False) -> Mesh:
     """The devices a batch of `n` rollouts runs on: the most that share its blocks
-    evenly. Its gradient and parts come out replicated on them (`replicated(n)`)."""
-    devices = jax.devices()
+    evenly (the first alone with `one`, `serial`). Its gradient and parts come out
+    replicated on them (`replicated(n)`)."""
+    devices = jax.devices()[:1] if one else jax.devices()
     nb = _blocks(n)[1]
     return Mesh(np.array(devices[: max(k for k in range(1, min(len(devices), nb) + 1) if nb % k == 0)]), (_AXIS,))
 
 
-def places(k: int) -> list:
+def places(k: int, one: bool = False) -> list:
     """Where `k` single-device programs run side by side, a thread each (the
     gradient's blocks, the validation's chunks), at most one per device: on the
     CPU the first device each time, whose one executable then runs on every core
     at once (host devices share the same cores, and each would compile the program
     again: measured, 37 s against 63 s for tuning's first gradient on 2 cores);
-    elsewhere the first `k` devices."""
+    elsewhere the first `k` devices; a single place with `one` (`serial`)."""
     devices = jax.devices()
-    k = max(1, min(k, len(devices)))
+    k = 1 if one else max(1, min(k, len(devices)))
     return [devices[0]] * k if devices[0].platform == "cpu" else devices[:k]
 
 
-def replicated(n: int) -> NamedSharding:
+def replicated(n: int, one: bool = False) -> NamedSharding:
     """Where a batch of `n` leaves its gradient: put the trained leaves (and the
     optimiser's state) there too, so that every iteration calls one compiled program."""
-    return NamedSharding(batch_mesh(n), PartitionSpec())
+    return NamedSharding(batch_mesh(n, one), PartitionSpec())
 
 
 def _stacked_blocks(batch: Batch) -> Batch:
@@ -274,7 +282,7 @@ def _rollouts(tunable: Tunable, batch: Batch, ts, integrator: Integrator, reduce
     n = batch.K_factor.shape[0]
     block, nb = _blocks(n)
     blocks = _stacked_blocks(batch)
-    sharding = replicated(n)
+    sharding = replicated(n, serial(batch))
     params, static = eqx.partition(tunable, eqx.is_array)
     whole = lambda tree: jax.lax.with_sharding_constraint(tree, sharding)  # noqa: E731
     # replicated, so that the per-block gradients are summed whole (the same sum on any mesh)

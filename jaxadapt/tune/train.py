@@ -31,7 +31,7 @@ import optax
 from ..errors import CheckpointError
 from ..files import atomic_write, npz_bytes, rotate_write, set_aside
 from .config import Problem
-from .objective import CostParts, block_parts, loss_of_parts, make_batch, places, split_blocks
+from .objective import CostParts, block_parts, loss_of_parts, make_batch, places, serial, split_blocks
 from .params import Tunable
 
 CHECKPOINT = "checkpoint.npz"
@@ -76,7 +76,7 @@ def loss_and_grad(params, static, batch, ts, integrator, objective):
     first iteration and every later one, and any caller, run the same programs."""
     n = batch.K_factor.shape[0]
     blocks = split_blocks(batch)
-    devices = places(len(blocks))
+    devices = places(len(blocks), serial(batch))
     size = blocks[0].K_factor.shape[0]
 
     def block_fn(p, b):
