@@ -25,7 +25,7 @@ CPU runtime (not reported upstream from here).
 The rule in jaxadapt: a program that runs on several devices at once holds no
 batched LAPACK call. The sweep's engine and `--engine diffrax` programs and the
 tuning blocks' forward and reverse passes do not (tests/test_sweep.py and
-tests/test_tune.py lower them and check, `helpers.batched_lapack_calls`); the
+tests/test_tune.py lower them and check, `jaxadapt.unroll.batched_lapack_calls`); the
 draws, which do, run alone in the calling thread. A plant whose vector field calls
 `jnp.linalg` (none shipped) is solved one matrix at a time by the default engine
 (`jaxadapt.unroll._calls_lapack`), and where it is vmapped (`--engine diffrax`,

@@ -15,7 +15,7 @@ from .observer import AdaptiveObserver
 from .plants import AbstractPlant
 from .regulator import AdaptiveRegulator
 from .switching import SWITCHES
-from .unroll import calls_lapack
+from .unroll import batched_lapack_calls
 
 
 class Design(eqx.Module):
@@ -94,7 +94,7 @@ def vmap_calls_lapack(plant: AbstractPlant, state_shape: tuple, m: int) -> bool:
     call jaxlib's CPU LAPACK kernels (a `jnp.linalg` call)? Then the paths that vmap
     the plant (`--engine diffrax`, tuning's forward and reverse passes) run one
     program at a time: a batched LAPACK call in programs run side by side can hang
-    XLA's CPU client (`jaxadapt.unroll.calls_lapack`). Checked once per plant
+    XLA's CPU client (`jaxadapt.unroll.batched_lapack_calls`). Checked once per plant
     structure and shapes."""
     leaves, treedef = jax.tree_util.tree_flatten(plant)
     shapes = tuple((tuple(np.shape(x)), jnp.result_type(x)) for x in leaves)
@@ -103,7 +103,7 @@ def vmap_calls_lapack(plant: AbstractPlant, state_shape: tuple, m: int) -> bool:
         two = lambda shape, dtype=jnp.result_type(float): jax.ShapeDtypeStruct((2, *shape), dtype)  # noqa: E731
         batch = jax.tree_util.tree_unflatten(treedef, [two(*sd) for sd in shapes])
         field = jax.vmap(lambda p, x, u: p.vector_field(x, u))
-        _VMAP_LAPACK[key] = calls_lapack(field, batch, two(state_shape), two((m,)))
+        _VMAP_LAPACK[key] = bool(batched_lapack_calls(jax.jit(field).lower(batch, two(state_shape), two((m,)))))
     return _VMAP_LAPACK[key]
 
 

@@ -33,6 +33,7 @@ its operands stacked batch-last, vmapped over the lanes (a LAPACK call one lane 
 time, `_calls_lapack`): slower than unrolled arithmetic, but whatever jax can vmap runs.
 """
 
+import re
 from collections.abc import Callable, Sequence
 
 import equinox as eqx
@@ -433,23 +434,33 @@ def _vmapped(eqn, ins):
     return [to_rows(o, True) for o in outs]
 
 
-def calls_lapack(fn: Callable, *args) -> bool:
-    """Does `fn` (jitted, for the shapes of `args`) call jaxlib's CPU LAPACK kernels?
+def batched_lapack_calls(lowered: jax.stages.Lowered) -> list[str]:
+    """The calls of a lowered program to jaxlib's CPU LAPACK kernels that take a batch
+    of matrices (name and operand shape).
 
-    Given a batch of matrices those kernels wait on XLA's intra-op threads for the
-    batch's parts, and a program with such a call, run on several devices (or from
-    several threads) at once, can hang (benchmarks/repro_thread_deadlock.py); one
-    matrix at a time is solved in place."""
-    shapes = jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(np.shape(a), jnp.result_type(a)), args)
-    return "custom_call @lapack_" in jax.jit(fn).lower(*shapes).as_text()
+    Those kernels split a batch over XLA's intra-op thread pool and wait for the parts
+    on the calling pool thread: a program with such a call, run on several devices (or
+    from several threads) at once, can leave every pool thread waiting and hang
+    (benchmarks/repro_thread_deadlock.py). A single matrix is solved in place."""
+    calls = []
+    for line in lowered.as_text().splitlines():
+        if "custom_call @lapack_" not in line:
+            continue
+        operands = line.rsplit(" : (", 1)[1].split(") -> ")[0]
+        for dims in re.findall(r"tensor<([0-9x]+)x[a-z]+[0-9]*>", operands):
+            shape = [int(d) for d in dims.split("x")]
+            if len(shape) > 2 and np.prod(shape[:-2]) > 1:
+                calls.append(line.split("custom_call @")[1].split("(")[0] + f" {shape}")
+    return calls
 
 
 def _calls_lapack(bind, args, axes) -> bool:
-    """Does the primitive, vmapped (over 2 lanes), call LAPACK (`calls_lapack`)?"""
+    """Does the primitive, vmapped (over 2 lanes), make a batched LAPACK call
+    (`batched_lapack_calls`)?"""
     shapes = [
         jax.ShapeDtypeStruct((*a.shape[:-1], 2) if ax is not None else a.shape, a.dtype) for a, ax in zip(args, axes)
     ]
-    return calls_lapack(jax.vmap(bind, in_axes=axes, out_axes=-1), *shapes)
+    return bool(batched_lapack_calls(jax.jit(jax.vmap(bind, in_axes=axes, out_axes=-1)).lower(*shapes)))
 
 
 def _unbatched(entries: np.ndarray, dtype) -> jax.Array:

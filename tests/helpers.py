@@ -1,7 +1,5 @@
 """Shared test helpers: small closed loops and random states."""
 
-import re
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,6 +20,7 @@ from jaxadapt.cache import cacheable_checks
 from jaxadapt.plants import AbstractArm, ThreeLinkArm
 from jaxadapt.reproduce import scenario_path
 from jaxadapt.scenario import load
+from jaxadapt.unroll import batched_lapack_calls as batched_lapack_calls
 
 
 def paper_scenario(name="fig6_7"):
@@ -141,20 +140,12 @@ def reduced_against_full(A_m, t1: float):
     return out
 
 
-def batched_lapack_calls(lowered) -> list[str]:
-    """The LAPACK calls of a lowered program that take a batch of matrices.
+class SolvedArm(TwoLinkArm):
+    """The paper's arm with its mass matrix D(q) inverted by `jnp.linalg.solve` (an LU
+    with pivoting, which has no unrolled rule); no `kind`, so it is not registered."""
 
-    jaxlib's CPU LAPACK kernels split a batch over XLA's intra-op thread pool and wait
-    for the parts on the calling pool thread: a program with such a call, run on
-    several devices at once, can leave every pool thread waiting and hang
-    (benchmarks/repro_thread_deadlock.py). A single matrix is solved in place."""
-    calls = []
-    for line in lowered.as_text().splitlines():
-        if "custom_call @lapack_" not in line:
-            continue
-        operands = line.rsplit(" : (", 1)[1].split(") -> ")[0]
-        for dims in re.findall(r"tensor<([0-9x]+)x[a-z]+[0-9]*>", operands):
-            shape = [int(d) for d in dims.split("x")]
-            if len(shape) > 2 and np.prod(shape[:-2]) > 1:
-                calls.append(line.split("custom_call @")[1].split("(")[0] + f" {shape}")
-    return calls
+    def vector_field(self, state, u):
+        d11, d12, d22 = self.mass_matrix(state[1])
+        D = jnp.array([[d11, d12], [d12, d22]])
+        r = D @ super().vector_field(state, u)[2:]  # D(q) q'' = r
+        return jnp.concatenate([state[2:], jnp.linalg.solve(D, r)])

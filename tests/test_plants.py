@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import energy_drift
+from helpers import SolvedArm, energy_drift
 from reference import arm_rhs
 
 from jaxadapt import TwoLinkArm, plant_truth
@@ -96,8 +96,6 @@ def test_a_vector_field_calling_lapack_is_known():
     """`vmap_calls_lapack` finds a `jnp.linalg` call in a plant's vmapped vector field
     (then the paths that batch it run one program at a time), and none in the
     shipped plants'."""
-    from test_unroll import SolvedArm
-
     from jaxadapt.assemble import vmap_calls_lapack
     from jaxadapt.plants import ThreeLinkArm
 

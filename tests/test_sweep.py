@@ -15,7 +15,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from helpers import batched_lapack_calls
+from helpers import SolvedArm, batched_lapack_calls
 
 from jaxadapt import TwoLinkArm, cli, plant_truth
 from jaxadapt.cache import cacheable_checks
@@ -187,7 +187,7 @@ def test_cases_of_the_same_shapes_compile_one_sampler(monkeypatch):
 
 def test_programs_run_on_all_devices_at_once_take_no_batch_of_matrices(tmp_path):
     """The engine and diffrax programs run on every device at once, so they must hold
-    no batched LAPACK call (`helpers.batched_lapack_calls`: one can hang XLA's CPU
+    no batched LAPACK call (`jaxadapt.unroll.batched_lapack_calls`: one can hang XLA's CPU
     client). The draws take batches of matrices (each arm's truth), and run alone."""
     spec = load_spec(write_sweep(tmp_path, chunk=9))
     runner, case = Runner(spec), spec.cases[0]
@@ -208,8 +208,6 @@ def test_a_plant_calling_lapack_sweeps_on_one_device_with_diffrax(tmp_path):
     hang XLA's CPU client; the default engine solves one matrix at a time and keeps
     every device."""
     import dataclasses
-
-    from test_unroll import SolvedArm
 
     spec = load_spec(write_sweep(tmp_path, chunk=9))
     solved = dataclasses.replace(

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import batched_lapack_calls
+from helpers import SolvedArm, batched_lapack_calls
 from jax.dtypes import float0
 
 from jaxadapt.design import certificate_margin, matching_gain, place_observer_poles, spr_pair
@@ -202,7 +202,7 @@ def batch(problem):
 def test_block_programs_take_no_batch_of_matrices(problem, batch):
     """A block's forward and reverse passes run on every device at once
     (`loss_and_grad`), so they must hold no batched LAPACK call
-    (`helpers.batched_lapack_calls`: one can hang XLA's CPU client). The design's
+    (`jaxadapt.unroll.batched_lapack_calls`: one can hang XLA's CPU client). The design's
     solves, shared by the block, take one matrix each."""
     params, static = eqx.partition(problem.tunable, problem.spec)
     ts = tuple(problem.ts.tolist())
@@ -223,8 +223,6 @@ def test_a_plant_calling_lapack_tunes_one_program_at_a_time(batch, monkeypatch):
     (jnp.linalg) runs its blocks on one place and its forward passes on a one-device
     mesh (batched LAPACK calls side by side can hang XLA's CPU client); the arm's
     use them all."""
-    from test_unroll import SolvedArm
-
     from jaxadapt.tune.objective import batch_mesh, places, serial
 
     arms = batch.plant

@@ -5,11 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import batched_lapack_calls, paper_scenario, random_linear_design
+from helpers import SolvedArm, batched_lapack_calls, paper_scenario, random_linear_design
 
 from jaxadapt import Design, Integrator, initial_state, make_loop, simulate
 from jaxadapt.engine import simulate_batch
-from jaxadapt.plants import TwoLinkArm
 from jaxadapt.sweep.samplers import Sampler, draw_batch
 from jaxadapt.unroll import Unrolled, batch_last, batch_last_vjp
 
@@ -154,17 +153,6 @@ def test_primitives_without_a_rule_have_the_plain_gradient():
         np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-14)
 
 
-class SolvedArm(TwoLinkArm):
-    """The paper's arm with its mass matrix D(q) inverted by `jnp.linalg.solve` (an LU
-    with pivoting, which has no unrolled rule); no `kind`, so it is not registered."""
-
-    def vector_field(self, state, u):
-        d11, d12, d22 = self.mass_matrix(state[1])
-        D = jnp.array([[d11, d12], [d12, d22]])
-        r = D @ super().vector_field(state, u)[2:]  # D(q) q'' = r
-        return jnp.concatenate([state[2:], jnp.linalg.solve(D, r)])
-
-
 def test_engine_runs_a_plant_with_a_linear_solve():
     """A plant whose vector field holds a primitive without an unrolled rule runs on
     the batch engine, and gives the plain path's rollouts, falls included."""
@@ -180,7 +168,7 @@ def test_engine_runs_a_plant_with_a_linear_solve():
         )
     )
     # its LAPACK calls take one matrix at a time: a batch of them can hang XLA's CPU
-    # client when the program runs on several devices at once (helpers.batched_lapack_calls)
+    # client when the program runs on several devices at once (jaxadapt.unroll.batched_lapack_calls)
     lowered = engine.lower(solved, state0)
     assert "custom_call @lapack_dgetrf" in lowered.as_text() and batched_lapack_calls(lowered) == []
     out = engine(solved, state0)
