@@ -5,6 +5,7 @@ import hashlib
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -265,8 +266,10 @@ def _cli(args, env_extra=None, prefix=(), **kw):
     return subprocess.Popen([*prefix, sys.executable, "-c", code, *args], env=env, cwd=REPO, text=True, **kw)
 
 
-def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_path):
-    """A sweep sharded over 2 host devices is killed (SIGKILL) once its first chunks
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["kill", "ctrl-c"])
+def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_path, sig):
+    """A sweep sharded over 2 host devices is killed (SIGKILL), or interrupted (Ctrl-C:
+    exit 130 at once, one line), once its first chunks
     exist; resumed here on 1 device it completes to the 1-device reference table,
     so the 2-device chunks are row-for-row identical to 1-device ones (the whole
     table on a 2-device mesh is compared in test_sweep_multihost.py). Chunks of one
@@ -295,15 +298,19 @@ def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_
                     break
                 time.sleep(0.005)
             finished = proc.poll() is not None
-            proc.kill()
+            proc.send_signal(sig)
+            rc = proc.wait(timeout=60)
         finally:
             proc.kill()
             proc.wait()
-    assert not finished, "the sweep ended before it could be killed: " + (tmp_path / "stderr").read_text()[-3000:]
+    err = (tmp_path / "stderr").read_text()
+    assert not finished, "the sweep ended before it could be killed: " + err[-3000:]
+    if sig == signal.SIGINT:
+        assert rc == 130 and err.rstrip().endswith("jaxadapt: interrupted") and "Traceback" not in err, err[-3000:]
     n_before = len(list((out / "chunks").glob("*.npz")))
     assert 9 <= n_before < 18 and not (out / "rollouts.csv").exists()
     assert "2 device(s)" in (tmp_path / "stdout").read_text()
-    assert "rollout" in (tmp_path / "stderr").read_text()  # the progress bar
+    assert "rollout" in err  # the progress bar
     assert json.loads((out / "manifest.json").read_text())["lanes"] == 4
     run_sweep(load_spec(path), out, resume=True, progress=False, plots=False)
     assert (out / "rollouts.csv").read_text() == reference
