@@ -7,7 +7,7 @@ Where: `$JAXADAPT_CACHE_DIR` if set, else `$XDG_CACHE_HOME/jaxadapt/jax`, else
 `~/.cache/jaxadapt/jax`. A `JAX_COMPILATION_CACHE_DIR` of the user's own wins over
 all of these (jax reads it itself).
 Off: `JAXADAPT_CACHE=0` (or `off`, `false`, `no`) in the environment, or
-`jaxadapt --no-cache ...`. The directory may be deleted at any time; where the `filelock`
+`jaxadapt --no-cache ...` (`1`, `on`, `true`, `yes` leave it on; another word is an error). The directory may be deleted at any time; where the `filelock`
 package is installed it is capped at `MAX_BYTES` (least recently used entries go
 first), otherwise it grows (fig5.toml's programs take about 1 MB).
 
@@ -40,6 +40,7 @@ if TYPE_CHECKING:
 ENV_SWITCH = "JAXADAPT_CACHE"
 ENV_DIR = "JAXADAPT_CACHE_DIR"
 OFF = ("0", "off", "false", "no")
+ON = ("", "1", "on", "true", "yes")
 #: the cache directory is kept below this size (bytes)
 MAX_BYTES = 2 * 1024**3
 
@@ -57,6 +58,15 @@ def cache_dir() -> Path | None:
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
     return Path(os.environ[ENV_DIR]).expanduser() if os.environ.get(ENV_DIR) else default_dir()
+
+
+def switch_error() -> str | None:
+    """A message naming `JAXADAPT_CACHE` when it holds neither an off nor an on word
+    (a typo such as `JAXADAPT_CACHE=of` would otherwise leave the cache on), else None."""
+    value = os.environ.get(ENV_SWITCH)
+    if value is None or value.strip().lower() in OFF + ON:
+        return None
+    return f"{ENV_SWITCH}: expected one of {', '.join(OFF)} (off) or {', '.join(ON[1:])} (on), got {value!r}"
 
 
 def enable_cache(enabled: bool = True) -> Path | None:

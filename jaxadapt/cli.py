@@ -259,7 +259,9 @@ def _main(argv) -> int:
             )
             return 2
         os.environ["JAXADAPT_MEMORY_LIMIT_GB"] = repr(args.memory_limit)
-    message = _host_devices(args)
+    from .cache import switch_error
+
+    message = switch_error() or _host_devices(args)
     if message:
         print(f"jaxadapt: error: {message}", file=sys.stderr)
         return 2

@@ -31,6 +31,19 @@ def test_cache_directory_and_switches(monkeypatch, tmp_path):
     assert cache.enable_cache(False) is None  # --no-cache
 
 
+def test_a_misspelt_cache_switch_is_an_error(monkeypatch, capsys):
+    """`JAXADAPT_CACHE=of` names the variable and exits 2 instead of leaving the cache on."""
+    from jaxadapt.cli import main
+
+    for word in ("0", "OFF", " yes ", "1", ""):
+        monkeypatch.setenv("JAXADAPT_CACHE", word)
+        assert cache.switch_error() is None
+    monkeypatch.setenv("JAXADAPT_CACHE", "of")
+    assert main(["simulate", "no-such.toml", "--out", "r.npz"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("jaxadapt: error: JAXADAPT_CACHE:") and "'of'" in err and err.count("\n") == 1, err
+
+
 @pytest.mark.skipif(not Path("/proc/self/fdinfo").is_dir(), reason="needs Linux's /proc")
 def test_a_cache_directory_that_cannot_be_written_is_not_used(monkeypatch, tmp_path, capsys):
     """A cache path that is a file, or a folder no file can be created in (even by
