@@ -211,7 +211,13 @@ def _check_devices(args) -> str | None:
     import jax
 
     n = getattr(args, "devices", None)
-    have = len(jax.devices())
+    try:
+        have = len(jax.devices())
+    except (RuntimeError, AssertionError) as e:  # jax asserts where no platform of the list started
+        if not (platforms := os.environ.get("JAX_PLATFORMS")):
+            raise
+        why = str(e).split(" (set JAX_PLATFORMS", 1)[0] or "none of them is available"
+        return f"JAX_PLATFORMS={platforms!r}: jax could not start it ({why}); unset it, or set JAX_PLATFORMS=cpu"
     if jax.default_backend() == "cpu":
         have = min(have, os.cpu_count() or 1)
     if n is not None and n > have:

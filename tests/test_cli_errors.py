@@ -476,6 +476,24 @@ def test_no_traceback_in_a_real_process(tmp_path):
         assert p.returncode == 2 and words in p.stderr and "Traceback" not in p.stderr, p.stderr
 
 
+@pytest.mark.parametrize("platforms", ["cuda", "nonsense"])
+def test_a_platform_jax_cannot_start_is_one_line(tmp_path, platforms):
+    """`JAX_PLATFORMS` naming a platform this machine lacks: exit 2 and a line naming
+    the variable (for cuda, jax's own failure was an empty AssertionError)."""
+    _setup(tmp_path, {})
+    env = {**os.environ, "JAX_PLATFORMS": platforms}
+    p = subprocess.run(
+        [sys.executable, "-m", "jaxadapt.cli", "simulate", "s.toml", "--out", "r.npz"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=env,
+        timeout=300,
+    )
+    assert p.returncode == 2 and f"JAX_PLATFORMS='{platforms}'" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert not (tmp_path / "r.npz").exists()
+
+
 def test_interrupt_while_compiling_exits_cleanly(tmp_path):
     """Ctrl-C while a sweep's programs compile (an empty cache) ends the process at
     once with exit 130 and one line: it used to wait for the compile and then abort
