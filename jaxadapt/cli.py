@@ -276,6 +276,9 @@ def _main(argv) -> int:
         import jax
 
         jax.config.update("jax_enable_x64", not args.float32)
+        if getattr(args, "devices", None) and os.environ.get("JAX_NUM_CPU_DEVICES"):
+            # jax's own count wins over XLA_FLAGS' (_host_devices); --devices wins over both
+            jax.config.update("jax_num_cpu_devices", min(args.devices, os.cpu_count() or 1))
         from .cache import enable_cache
 
         enable_cache(not args.no_cache)

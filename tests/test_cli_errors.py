@@ -494,6 +494,28 @@ def test_a_platform_jax_cannot_start_is_one_line(tmp_path, platforms):
     assert not (tmp_path / "r.npz").exists()
 
 
+def test_devices_wins_over_jax_num_cpu_devices(tmp_path):
+    """`--devices 2` under the user's `JAX_NUM_CPU_DEVICES=1` runs on 2 devices, as it
+    does under an `XLA_FLAGS` device count (jax's own count overrode both, and the
+    command then said that only 1 device was available)."""
+    _setup(tmp_path, {})
+    env = {**os.environ, "JAX_NUM_CPU_DEVICES": "1", "JAXADAPT_CACHE": "0"}
+    p = subprocess.Popen(
+        [sys.executable, "-m", "jaxadapt.cli", "sweep", "sweep.toml", "--out", "o", "--devices", "2"],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        header = p.stdout.readline()  # printed before anything compiles
+    finally:
+        p.kill()
+        p.communicate()
+    assert "x 2 device(s)" in header, header
+
+
 def test_interrupt_while_compiling_exits_cleanly(tmp_path):
     """Ctrl-C while a sweep's programs compile (an empty cache) ends the process at
     once with exit 130 and one line: it used to wait for the compile and then abort
