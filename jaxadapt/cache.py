@@ -7,9 +7,10 @@ Where: `$JAXADAPT_CACHE_DIR` if set, else `$XDG_CACHE_HOME/jaxadapt/jax`, else
 `~/.cache/jaxadapt/jax`. A `JAX_COMPILATION_CACHE_DIR` of the user's own wins over
 all of these (jax reads it itself).
 Off: `JAXADAPT_CACHE=0` (or `off`, `false`, `no`) in the environment, or
-`jaxadapt --no-cache ...` (`1`, `on`, `true`, `yes` leave it on; another word is an error). The directory may be deleted at any time; where the `filelock`
-package is installed it is capped at `MAX_BYTES` (least recently used entries go
-first), otherwise it grows (fig5.toml's programs take about 1 MB).
+`jaxadapt --no-cache ...`; `1`, `on`, `true` or `yes` leave it on, another word is an
+error. The directory may be deleted at any time; where the `filelock` package is
+installed it is capped at `MAX_BYTES` (least recently used entries go first),
+otherwise it grows (fig5.toml's programs take about 1 MB).
 
 Every program is cached, however fast it compiled (`min_compile_time_secs = 0`):
 a start-up is many small programs, each of which costs more to compile than to

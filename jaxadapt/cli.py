@@ -13,6 +13,7 @@ import os
 import signal
 import sys
 
+from .cache import enable_cache, switch_error
 from .errors import describe
 from .machine import OWN_XLA_FLAGS, cpu
 
@@ -265,8 +266,6 @@ def _main(argv) -> int:
             )
             return 2
         os.environ["JAXADAPT_MEMORY_LIMIT_GB"] = repr(args.memory_limit)
-    from .cache import switch_error
-
     message = switch_error() or _host_devices(args)
     if message:
         print(f"jaxadapt: error: {message}", file=sys.stderr)
@@ -279,8 +278,6 @@ def _main(argv) -> int:
         if getattr(args, "devices", None) and os.environ.get("JAX_NUM_CPU_DEVICES"):
             # jax's own count wins over XLA_FLAGS' (_host_devices); --devices wins over both
             jax.config.update("jax_num_cpu_devices", min(args.devices, os.cpu_count() or 1))
-        from .cache import enable_cache
-
         enable_cache(not args.no_cache)
         message = _check_devices(args)
         if message:
