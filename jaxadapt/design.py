@@ -204,7 +204,7 @@ class Certificate(eqx.Module):
 
     with Y B_d = [Y_1 B_hat, ..., Y_n B_hat] and Y B_d k = sum_i Y_i B_hat K[:, i].
     The constants of P and C are computed once; the spectral norm is the square root
-    of the largest eigenvalue of an m x m Gram matrix (closed form for m <= 2), so the
+    of the largest eigenvalue of an m x m Gram matrix (closed form for m <= 3), so the
     margin is plain arithmetic with finite gradients everywhere (Y = 0 at t = 0)."""
 
     P: Float[Array, "n n"]
