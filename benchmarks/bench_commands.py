@@ -38,6 +38,7 @@ import time
 import tomllib
 from pathlib import Path
 
+import targets
 from bench_throughput import cpu_model
 
 HERE = Path(__file__).resolve().parent
@@ -516,6 +517,8 @@ def main(argv=None):
     a.out.write_text(json.dumps(res, indent=2, default=float))
     if {"sweep", "metrics", "gradient"} <= set(res):
         a.out.with_suffix(".md").write_text(markdown(res))
+    if a.out == HERE / "results" / "commands.json":
+        targets.update()  # issue 8's targets in results/latest.{json,md}
     print(f"wrote {a.out}")
 
 

@@ -23,6 +23,8 @@ import sys
 import time
 from pathlib import Path
 
+import targets
+
 HERE = Path(__file__).resolve().parent
 
 
@@ -672,6 +674,8 @@ def main(argv=None):
     table = markdown(results)
     args.out.with_suffix(".md").write_text(table)
     print(table)
+    if args.out == HERE / "results" / "latest.json":
+        targets.update()  # issue 8's targets, from this run and the commands' latest
     log(f"wrote {args.out} and {args.out.with_suffix('.md')}")
     return 0
 

@@ -37,6 +37,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import targets
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 DEFAULT_SCENARIO = ROOT / "jaxadapt" / "scenarios" / "fig5.toml"
@@ -256,6 +258,8 @@ def main() -> int:
         f"{e['cpus']} CPUs, load average {tuple(round(x, 2) for x in e['load_average'])}; "
         f"the best of {args.repeats} pair(s) of runs, each pair on a fresh cache\n\n{text}\n"
     )
+    if args.out == HERE / "results" / "startup.json":
+        targets.update()  # issue 8's targets in results/latest.{json,md}
     print(f"wrote {args.out} and {md}")
     return 0
 
