@@ -6,6 +6,7 @@ the traceback).
 """
 
 import argparse
+import contextlib
 import gc
 import importlib.util
 import mmap
@@ -277,7 +278,8 @@ def _main(argv) -> int:
         jax.config.update("jax_enable_x64", not args.float32)
         if getattr(args, "devices", None) and os.environ.get("JAX_NUM_CPU_DEVICES"):
             # jax's own count wins over XLA_FLAGS' (_host_devices); --devices wins over both
-            jax.config.update("jax_num_cpu_devices", min(args.devices, os.cpu_count() or 1))
+            with contextlib.suppress(RuntimeError):  # an in-process caller's backend has started
+                jax.config.update("jax_num_cpu_devices", min(args.devices, os.cpu_count() or 1))
         enable_cache(not args.no_cache)
         message = _check_devices(args)
         if message:
