@@ -24,92 +24,62 @@ def _load(path: Path) -> dict | None:
         return None
 
 
+#: a bound's test of a value
+BOUNDS = {">=": lambda v, b: v >= b, "<=": lambda v, b: v <= b, "<": lambda v, b: v < b}
+
+
+def _row(what: str, value: float, source: str, bound: tuple[str, float] | None = None, unit: str = "") -> dict:
+    """A target's row; `met` follows from `bound` (an operator of BOUNDS and a number)."""
+    return dict(
+        what=what,
+        value=value,
+        target=f"{bound[0]} {bound[1]:g}{unit}" if bound else None,
+        met=BOUNDS[bound[0]](value, bound[1]) if bound else None,
+        source=source,
+    )
+
+
 def targets(results: Path = RESULTS) -> list[dict]:
     """One row per target: what, value, target, met (None where the issue sets no bound), source."""
     rows = []
     commands, startup, latest = (_load(results / f) for f in ("commands.json", "startup.json", "latest.json"))
     if commands and not commands.get("quick"):
         when = f"commands.json, {commands['date']}"
-        sweep = commands.get("sweep")
-        if sweep:
+        if sweep := commands.get("sweep"):
             wall = {r["command"]: r["wall_s"] for r in sweep["rows"]}
-            cold, ref = (
-                wall["jaxadapt sweep (engine, cold cache)"],
-                wall["jaxadapt sweep --engine diffrax (cold cache)"],
+            cold = wall["jaxadapt sweep (engine, cold cache)"]
+            ref = wall["jaxadapt sweep --engine diffrax (cold cache)"]
+            what = f"`jaxadapt sweep {sweep['file']}` cold, speed-up over `--engine diffrax` ({cold:.1f} s against {ref:.1f} s)"
+            rows.append(_row(what, round(ref / cold, 2), when, (">=", 10)))
+            rows.append(_row("the same, cold wall time on 2 cores (stretch)", round(cold, 1), when, ("<", 30), " s"))
+        if grad := commands.get("gradient"):
+            what = (
+                f"one tuning gradient of {grad['N']} rollouts of {grad['t1']:g} s over its forward batch "
+                f"(peak RSS {grad['gradient_peak_rss_mb']:.0f} MB)"
             )
-            rows += [
-                dict(
-                    what=f"`jaxadapt sweep {sweep['file']}` cold, speed-up over `--engine diffrax` "
-                    f"({cold:.1f} s against {ref:.1f} s)",
-                    value=round(ref / cold, 2),
-                    target=">= 10",
-                    met=ref / cold >= 10,
-                    source=when,
-                ),
-                dict(
-                    what="the same, cold wall time on 2 cores (stretch)",
-                    value=round(cold, 1),
-                    target="< 30 s",
-                    met=cold < 30,
-                    source=when,
-                ),
-            ]
-        grad = commands.get("gradient")
-        if grad:
-            rows.append(
-                dict(
-                    what=f"one tuning gradient of {grad['N']} rollouts of {grad['t1']:g} s over its forward batch "
-                    f"(peak RSS {grad['gradient_peak_rss_mb']:.0f} MB)",
-                    value=round(grad["ratio"], 2),
-                    target="<= 5",
-                    met=grad["ratio"] <= 5,
-                    source=when,
-                )
+            rows.append(_row(what, round(grad["ratio"], 2), when, ("<=", 5)))
+        if tune := commands.get("tune"):
+            now, before = max(tune["rows"], key=lambda r: r["devices"]), tune["before"]
+            what = (
+                f"`jaxadapt tune`: s per iteration at batch {tune['batch']} ({now['steady_s']:.2f} s) over the "
+                f"command before issue 8 at {before['batch']} ({before['steady_s']:.2f} s)"
             )
-        tune = commands.get("tune")
-        if tune:
-            now = max(tune["rows"], key=lambda r: r["devices"])
-            before = tune["before"]
-            ratio = now["steady_s"] / before["steady_s"]
-            rows.append(
-                dict(
-                    what=f"`jaxadapt tune`: s per iteration at batch {tune['batch']} ({now['steady_s']:.2f} s) over the "
-                    f"command before issue 8 at {before['batch']} ({before['steady_s']:.2f} s)",
-                    value=round(ratio, 2),
-                    target="<= 1",
-                    met=ratio <= 1,
-                    source=when,
-                )
-            )
+            rows.append(_row(what, round(now["steady_s"] / before["steady_s"], 2), when, ("<=", 1)))
     if startup:
-        second = startup["best"]["plain"]["second"]
-        rows.append(
-            dict(
-                what="second-run start-up of `jaxadapt simulate jaxadapt/scenarios/fig5.toml`",
-                value=round(second, 2),
-                target="< 5 s",
-                met=second < 5,
-                source=f"startup.json, {startup['env']['time']}",
-            )
-        )
+        what = "second-run start-up of `jaxadapt simulate jaxadapt/scenarios/fig5.toml`"
+        second = round(startup["best"]["plain"]["second"], 2)
+        rows.append(_row(what, second, f"startup.json, {startup['env']['time']}", ("<", 5), " s"))
     if latest:
-        t = latest["targets"]
+        when = f"latest.json, {latest['env'].get('date', '')}"
         for key, what in [
             ("speedup_vs_scipy_loop", "speed-up over the scipy loop"),
             ("speedup_vs_numpy_rk4_matched", "speed-up over numpy RK4 at matched accuracy"),
             ("ratio_to_arithmetic_limit_tsit5", "ratio to the arithmetic limit, Tsit5"),
             ("ratio_to_arithmetic_limit_rk4", "ratio to the arithmetic limit, RK4"),
         ]:
-            if key in t:
-                rows.append(
-                    dict(
-                        what=what + " (to stay as it is or improve)",
-                        value=round(t[key]["value"], 2),
-                        target=None,
-                        met=None,
-                        source=f"latest.json, {latest['env'].get('date', '')}",
-                    )
-                )
+            if key in latest["targets"]:
+                value = round(latest["targets"][key]["value"], 2)
+                rows.append(_row(what + " (to stay as it is or improve)", value, when))
     return rows
 
 
@@ -124,7 +94,7 @@ def markdown(rows: list[dict]) -> str:
         " (the ratios of the throughput table are this file's own). The throughput table's"
         " `gradient_over_forward_reverse_mode` is that benchmark's own workload (100 rollouts of 20 s,"
         " `jax.grad` through `jax.vmap(simulate)`), not the issue's gradient, which runs tuning's path"
-        " (the third row).",
+        " (the row of one tuning gradient).",
         "",
         "| target | value | bound | met | from |",
         "|---|---|---|---|---|",

@@ -41,7 +41,7 @@ if TYPE_CHECKING:
 ENV_SWITCH = "JAXADAPT_CACHE"
 ENV_DIR = "JAXADAPT_CACHE_DIR"
 OFF = ("0", "off", "false", "no")
-ON = ("", "1", "on", "true", "yes")
+ON = ("1", "on", "true", "yes")
 #: the cache directory is kept below this size (bytes)
 MAX_BYTES = 2 * 1024**3
 
@@ -65,9 +65,9 @@ def switch_error() -> str | None:
     """A message naming `JAXADAPT_CACHE` when it holds neither an off nor an on word
     (a typo such as `JAXADAPT_CACHE=of` would otherwise leave the cache on), else None."""
     value = os.environ.get(ENV_SWITCH)
-    if value is None or value.strip().lower() in OFF + ON:
+    if value is None or value.strip().lower() in ("", *OFF, *ON):
         return None
-    return f"{ENV_SWITCH}: expected one of {', '.join(OFF)} (off) or {', '.join(ON[1:])} (on), got {value!r}"
+    return f"{ENV_SWITCH}: expected one of {', '.join(OFF)} (off) or {', '.join(ON)} (on), got {value!r}"
 
 
 def enable_cache(enabled: bool = True) -> Path | None:

@@ -107,7 +107,8 @@ def _common(top: bool) -> argparse.ArgumentParser:
 
 def _host_devices(args) -> str | None:
     """Before jax starts its backend: the host (CPU) device count. `sweep` and `tune`
-    use one device per core unless `--devices N`. Returns an error message or None
+    use one device per core unless `--devices N`, which also wins over the user's
+    `XLA_FLAGS` count and `JAX_NUM_CPU_DEVICES`. Returns an error message or None
     (also for an `XLA_FLAGS` entry that is no XLA flag, which XLA would abort on)."""
     for flag in os.environ.get("XLA_FLAGS", "").split():
         if flag.startswith("-") and not flag.startswith("--xla_"):  # not checked: a quoted value's words
@@ -123,7 +124,13 @@ def _host_devices(args) -> str | None:
     flags = os.environ.get("XLA_FLAGS", "")
     if n is None and "xla_force_host_platform_device_count" in flags:
         return None  # the user's own setting
-    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={min(n or cores, cores)}".strip()
+    count = min(n or cores, cores)
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+    if n is not None and os.environ.get("JAX_NUM_CPU_DEVICES"):  # jax's own count, which wins over XLA_FLAGS'
+        import jax
+
+        with contextlib.suppress(RuntimeError):  # an in-process caller's backend has started
+            jax.config.update("jax_num_cpu_devices", count)
     return None
 
 
@@ -276,10 +283,6 @@ def _main(argv) -> int:
         import jax
 
         jax.config.update("jax_enable_x64", not args.float32)
-        if getattr(args, "devices", None) and os.environ.get("JAX_NUM_CPU_DEVICES"):
-            # jax's own count wins over XLA_FLAGS' (_host_devices); --devices wins over both
-            with contextlib.suppress(RuntimeError):  # an in-process caller's backend has started
-                jax.config.update("jax_num_cpu_devices", min(args.devices, os.cpu_count() or 1))
         enable_cache(not args.no_cache)
         message = _check_devices(args)
         if message:
