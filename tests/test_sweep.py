@@ -266,6 +266,12 @@ def _cli(args, env_extra=None, prefix=(), **kw):
     return subprocess.Popen([*prefix, sys.executable, "-c", code, *args], env=env, cwd=REPO, text=True, **kw)
 
 
+def _chunks(out):
+    """The chunks written, without an atomic write's hidden temporary (`.NAME....npz`,
+    which `Path.glob` matches too and an interrupted write removes)."""
+    return [p for p in (out / "chunks").glob("*.npz") if not p.name.startswith(".")]
+
+
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["kill", "ctrl-c"])
 def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_path, sig):
     """A sweep sharded over 2 host devices is killed (SIGKILL), or interrupted (Ctrl-C:
@@ -294,7 +300,7 @@ def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_
             t0 = time.monotonic()
             # the niced child gets little CPU on a busy machine: the limit is its own CPU time
             while proc.poll() is None and _cpu_seconds(proc.pid) < 240 and time.monotonic() - t0 < 1800:
-                if len(list((out / "chunks").glob("*.npz"))) >= 9:
+                if len(_chunks(out)) >= 9:
                     break
                 time.sleep(0.005)
             finished = proc.poll() is not None
@@ -307,7 +313,7 @@ def test_killed_two_device_sweep_resumes_to_the_one_device_table(reference, tmp_
     assert not finished, "the sweep ended before it could be killed: " + err[-3000:]
     if sig == signal.SIGINT:
         assert rc == 130 and err.rstrip().endswith("jaxadapt: interrupted") and "Traceback" not in err, err[-3000:]
-    n_before = len(list((out / "chunks").glob("*.npz")))
+    n_before = len(_chunks(out))
     assert 9 <= n_before < 18 and not (out / "rollouts.csv").exists()
     assert "2 device(s)" in (tmp_path / "stdout").read_text()
     assert "rollout" in err  # the progress bar
