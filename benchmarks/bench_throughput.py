@@ -136,7 +136,7 @@ def main(argv=None):
     import jaxadapt
     from jaxadapt import Design, Integrator, initial_state, make_loop, simulate
     from jaxadapt.engine import simulate_batch
-    from jaxadapt.simulate import SOLVERS
+    from jaxadapt.integrate import SOLVERS
     from jaxadapt.sweep.samplers import Sampler, draw_batch
     from jaxadapt.unroll import batch_last
 

@@ -42,7 +42,7 @@ import numpy as np  # noqa: E402
 from bench_throughput import cpu_model  # noqa: E402
 
 from jaxadapt.errors import CheckpointError  # noqa: E402
-from jaxadapt.simulate import Integrator  # noqa: E402
+from jaxadapt.integrate import Integrator  # noqa: E402
 from jaxadapt.tune.config import load_problem  # noqa: E402
 from jaxadapt.tune.objective import batch_loss, make_batch  # noqa: E402
 from jaxadapt.tune.train import CHECKPOINT, _load_checkpoint, _read_checkpoint, loss_and_grad, optimizer_for  # noqa: E402

@@ -12,8 +12,8 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
+from jaxadapt.integrate import Integrator  # noqa: E402
 from jaxadapt.scenario import load  # noqa: E402
-from jaxadapt.simulate import Integrator  # noqa: E402
 from jaxadapt.sweep.samplers import Sampler  # noqa: E402
 from jaxadapt.tune.config import load_problem  # noqa: E402
 from jaxadapt.tune.validate import rollouts, summarise  # noqa: E402

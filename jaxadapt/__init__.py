@@ -1,43 +1,62 @@
 """jaxadapt: multivariable adaptive output-feedback regulation with an adaptive observer,
 as a differentiable JAX simulator (method.md restates the paper's equations)."""
 
-from .assemble import Design as Design
-from .assemble import Initial as Initial
-from .assemble import initial_state as initial_state
-from .assemble import make_loop as make_loop
-from .assemble import perturb_estimates as perturb_estimates
-from .closed_loop import ClosedLoop as ClosedLoop
-from .closed_loop import ClosedLoopState as ClosedLoopState
-from .closed_loop import Multisine as Multisine
-from .design import arm_reference_model as arm_reference_model
-from .design import certificate_margin as certificate_margin
-from .design import matching_gain as matching_gain
-from .design import nominal_initialisation as nominal_initialisation
-from .design import place_observer_poles as place_observer_poles
-from .design import plant_truth as plant_truth
-from .design import solve_lyapunov as solve_lyapunov
-from .design import spr_pair as spr_pair
-from .design import to_observer_form as to_observer_form
-from .errors import ConfigError as ConfigError
-from .filters import FilterBank as FilterBank
-from .filters import faddeev_leverrier as faddeev_leverrier
-from .metrics import summarise as summarise
-from .observer import AdaptiveObserver as AdaptiveObserver
-from .observer import ObserverState as ObserverState
-from .plants import AbstractArm as AbstractArm
-from .plants import AbstractPlant as AbstractPlant
-from .plants import LinearPlant as LinearPlant
-from .plants import ThreeLinkArm as ThreeLinkArm
-from .plants import TwoLinkArm as TwoLinkArm
-from .regulator import AdaptiveRegulator as AdaptiveRegulator
-from .regulator import RegulatorState as RegulatorState
-from .scenario import Scenario as Scenario
-from .scenario import ScenarioError as ScenarioError
-from .scenario import from_dict as from_dict
-from .scenario import load as load
-from .simulate import Integrator as Integrator
-from .simulate import Rollout as Rollout
-from .simulate import Status as Status
-from .simulate import simulate as simulate
+import importlib
 
+# Each public name and the module that defines it, imported on first use: `import jaxadapt`
+# and the command line then start without jax, so that the command reports a bad `JAX_*`
+# value, or a bad argument, in one line before jax is ever imported.
+_EXPORTS = {
+    "Design": "assemble",
+    "Initial": "assemble",
+    "initial_state": "assemble",
+    "make_loop": "assemble",
+    "perturb_estimates": "assemble",
+    "ClosedLoop": "closed_loop",
+    "ClosedLoopState": "closed_loop",
+    "Multisine": "closed_loop",
+    "arm_reference_model": "design",
+    "certificate_margin": "design",
+    "matching_gain": "design",
+    "nominal_initialisation": "design",
+    "place_observer_poles": "design",
+    "plant_truth": "design",
+    "solve_lyapunov": "design",
+    "spr_pair": "design",
+    "to_observer_form": "design",
+    "ConfigError": "errors",
+    "FilterBank": "filters",
+    "faddeev_leverrier": "filters",
+    "summarise": "metrics",
+    "AdaptiveObserver": "observer",
+    "ObserverState": "observer",
+    "AbstractArm": "plants",
+    "AbstractPlant": "plants",
+    "LinearPlant": "plants",
+    "ThreeLinkArm": "plants",
+    "TwoLinkArm": "plants",
+    "AdaptiveRegulator": "regulator",
+    "RegulatorState": "regulator",
+    "Scenario": "scenario",
+    "ScenarioError": "scenario",
+    "from_dict": "scenario",
+    "load": "scenario",
+    "Integrator": "integrate",
+    "Rollout": "integrate",
+    "Status": "integrate",
+    "simulate": "integrate",
+}
+__all__ = list(_EXPORTS)
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'jaxadapt' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -105,6 +105,16 @@ def _common(top: bool) -> argparse.ArgumentParser:
     return p
 
 
+def _import_jax() -> str | None:
+    """jax parses its `JAX_*` variables as it is imported (its backend starts later): a
+    value it cannot read is an error message, not a traceback."""
+    try:
+        import jax  # noqa: F401
+    except ValueError as e:  # "invalid truth value 'maybe' for environment 'JAX_ENABLE_X64'"
+        return f"{e} (jax reads its JAX_* environment variables when it is imported)"
+    return None
+
+
 def _host_devices(args) -> str | None:
     """Before jax starts its backend: the host (CPU) device count. `sweep` and `tune`
     use one device per core unless `--devices N`, which also wins over the user's
@@ -274,7 +284,7 @@ def _main(argv) -> int:
             )
             return 2
         os.environ["JAXADAPT_MEMORY_LIMIT_GB"] = repr(args.memory_limit)
-    message = switch_error() or _host_devices(args)
+    message = switch_error() or _import_jax() or _host_devices(args)
     if message:
         print(f"jaxadapt: error: {message}", file=sys.stderr)
         return 2

@@ -36,7 +36,7 @@ from jax import lax
 
 from ._types import Array, Float, Int
 from .closed_loop import ClosedLoop
-from .simulate import DIVERGED, MAX_STEPS, OK, SOLVERS, Integrator, diverged
+from .integrate import DIVERGED, MAX_STEPS, OK, SOLVERS, Integrator, diverged
 from .unroll import batch_last, batch_last_vjp, is_concrete
 
 #: iterations between refills of finished lanes in `simulate_batch`

@@ -23,7 +23,7 @@ from .assemble import Design
 from .closed_loop import ClosedLoop, ClosedLoopState
 from .design import Certificate, solve_lyapunov
 from .engine import AbstractReducer
-from .simulate import OK, STATUSES, Rollout
+from .integrate import OK, STATUSES, Rollout
 
 #: the settling tolerance on max_i |y_i| (rad for the arm)
 SETTLE_TOL = 0.01

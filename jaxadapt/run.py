@@ -9,11 +9,11 @@ from .assemble import initial_state, make_loop
 from .cache import cacheable_checks, lowered_program, storable_outputs
 from .closed_loop import ClosedLoopState
 from .files import finite_rows, write_npz
+from .integrate import Rollout, simulate
 from .metrics import Summary, summarise_trace, trace_fn
 from .observer import ObserverState
 from .regulator import RegulatorState
 from .scenario import Scenario
-from .simulate import Rollout, simulate
 
 storable_outputs(ClosedLoopState, ObserverState, RegulatorState, Summary)
 

@@ -23,11 +23,11 @@ from .assemble import Design, Initial, perturb_estimates
 from .design import matching_gain, place_observer_poles, plant_truth, spr_pair
 from .errors import ScenarioError, raises
 from .filters import REALISATIONS
+from .integrate import SOLVERS, Integrator, save_times
 from .plants import PLANTS, TwoLinkArm
 from .plants.base import REQUIRED
 from .regulator import SWITCHES
 from .schema import File, NonNegative, Positive, Seed, Steps, Table, array, choice, number, parse, tagged
-from .simulate import SOLVERS, Integrator, save_times
 
 #: the paper's observer poles for n = 4; n states get -3, -4, ..., -(n + 2)
 PAPER_OBSERVER_POLES = [-3.0, -4.0, -5.0, -6.0]

@@ -17,7 +17,7 @@ import pytest
 from helpers import cached_jit, paper_scenario
 
 from jaxadapt import Integrator, initial_state, make_loop, simulate
-from jaxadapt.simulate import OK, STOP_GRADIENT_MESSAGE
+from jaxadapt.integrate import OK, STOP_GRADIENT_MESSAGE
 
 TS = jnp.linspace(0.0, 1.5, 31)
 #: a small y_max so that the rollout from the larger q(0) falls mid-run (at about 0.6 s)

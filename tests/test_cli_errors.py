@@ -494,6 +494,49 @@ def test_a_platform_jax_cannot_start_is_one_line(tmp_path, platforms):
     assert not (tmp_path / "r.npz").exists()
 
 
+@pytest.mark.parametrize(
+    "variable, value, command",
+    [
+        ("JAX_ENABLE_X64", "maybe", ["simulate", "s.toml", "--out", "r.npz"]),
+        ("JAX_NUM_CPU_DEVICES", "abc", ["sweep", "sweep.toml", "--out", "o", "--devices", "2"]),
+    ],
+)
+def test_a_jax_variable_jax_cannot_read_is_one_line(tmp_path, variable, value, command):
+    """A `JAX_*` value jax cannot parse: exit 2 and one line with the value, before any
+    work (jax parses them on import, which printed its traceback while the package
+    imported jax eagerly)."""
+    _setup(tmp_path, {})
+    env = {**os.environ, variable: value}
+    p = subprocess.run(
+        [sys.executable, "-m", "jaxadapt.cli", *command],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env=env,
+        timeout=300,
+    )
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert p.stderr.count("\n") == 1 and p.stderr.startswith("jaxadapt: error: ") and repr(value)[1:-1] in p.stderr
+    assert not (tmp_path / "r.npz").exists() and not (tmp_path / "o").exists()
+
+
+def test_the_package_imports_jax_on_first_use():
+    """`import jaxadapt` and its command line load no jax (so the command can report a
+    bad `JAX_*` value or argument at once); every public name resolves to its
+    definition, `simulate` the function, whichever module was imported first."""
+    code = (
+        "import sys, jaxadapt, jaxadapt.cli\n"
+        "assert 'jax' not in sys.modules, 'jax imported'\n"
+        "import jaxadapt.integrate, jaxadapt.assemble\n"
+        "assert jaxadapt.simulate is jaxadapt.integrate.simulate\n"
+        "for name in jaxadapt.__all__:\n"
+        "    assert getattr(jaxadapt, name).__name__ == name, name\n"
+        "assert set(jaxadapt.__all__) <= set(dir(jaxadapt))\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+
+
 def test_devices_wins_over_jax_num_cpu_devices(tmp_path):
     """`--devices 2` under the user's `JAX_NUM_CPU_DEVICES=1` runs on 2 devices, as it
     does under an `XLA_FLAGS` device count (jax's own count overrode both, and the

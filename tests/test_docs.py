@@ -15,9 +15,9 @@ import pytest
 
 import jaxadapt
 from jaxadapt import cli
+from jaxadapt.integrate import Status
 from jaxadapt.metrics import Summary
 from jaxadapt.scenario import from_dict
-from jaxadapt.simulate import Status
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()

@@ -21,8 +21,8 @@ from jax.dtypes import float0
 
 from jaxadapt.design import certificate_margin, matching_gain, place_observer_poles, spr_pair
 from jaxadapt.errors import TuneFileError
+from jaxadapt.integrate import Integrator
 from jaxadapt.scenario import load
-from jaxadapt.simulate import Integrator
 from jaxadapt.tune import cli
 from jaxadapt.tune.config import from_dict, load_problem
 from jaxadapt.tune.objective import make_batch, split_blocks

@@ -41,9 +41,9 @@ from ..cache import cacheable_checks, lowered_program
 from ..design import plant_truth
 from ..engine import reduce_batch
 from ..files import finite_rows
+from ..integrate import Integrator, save_times, simulate
 from ..metrics import summarise_trace, summary_reducer, trace_fn
 from ..scenario import Scenario
-from ..simulate import Integrator, save_times, simulate
 from ..unroll import _Constants
 from .samplers import draw_batch
 from .spec import CONTROLLERS, Case, SweepSpec, check_engine, controller_design

@@ -23,6 +23,7 @@ from .. import limits
 from ..errors import TuneFileError, raises
 from ..files import table_sha256
 from ..filters import REALISATIONS
+from ..integrate import BATCHINGS, SOLVERS, Integrator, save_times
 from ..regulator import SWITCHES
 from ..scenario import Scenario, ScenarioError, load, read_toml
 from ..schema import (
@@ -43,7 +44,6 @@ from ..schema import (
     number,
     parse,
 )
-from ..simulate import BATCHINGS, SOLVERS, Integrator, save_times
 from ..sweep.samplers import Sampler
 from .hurwitz import MARGIN
 from .objective import SATURATIONS, Objective, check_output_matrix

@@ -44,8 +44,8 @@ from .._types import Array, Float, Int, Scalar
 from ..assemble import Design, Initial, initial_state, make_loop, vmap_calls_lapack
 from ..design import Certificate
 from ..engine import AbstractReducer, finish_batch, plant_axes, reduce_batch, simulate_lockstep
+from ..integrate import OK, Integrator
 from ..metrics import certificate
-from ..simulate import OK, Integrator
 from ..sweep.samplers import Sampler, draw_batch
 from .params import Tunable
 

@@ -27,9 +27,9 @@ import numpy as np
 from ..assemble import initial_state, make_loop
 from ..engine import Joint, reduce_batch
 from ..files import atomic_write
+from ..integrate import Integrator, save_times
 from ..metrics import summary_reducer
 from ..scenario import Scenario
-from ..simulate import Integrator, save_times
 from ..sweep.samplers import draw_batch
 from .objective import Objective, aggregate, cost_reducer, make_batch, places
 from .params import Tunable
