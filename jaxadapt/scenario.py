@@ -226,7 +226,7 @@ def read_toml(path, field: str | None = None) -> tuple[dict, str]:
             f"{field}: the path {str(path)!r} holds a NUL character" if field else "the path holds a NUL"
         )
     try:
-        text = path.read_bytes().decode()
+        text = path.read_bytes().decode("utf-8-sig")  # a byte-order mark, as Windows editors write, is dropped
         return tomllib.loads(text), text
     except FileNotFoundError:
         raise ScenarioError(f"{field}: no such file {path}" if field else f"{path}: no such file") from None

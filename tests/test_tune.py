@@ -542,6 +542,16 @@ def test_a_comment_edit_keeps_the_problem_s_fingerprint(problem, tune_file, tmp_
     changed = tmp_path / "changed.toml"
     changed.write_text(tune_file.read_text().replace("[objective]", "[objective]\nsettle_weight = 3.0"))
     assert load_problem(changed).fingerprint != problem.fingerprint
+    # saved with a byte-order mark (as Windows editors write), tune file and base alike
+    marked = tmp_path / "marked.toml"
+    marked.write_bytes(b"\xef\xbb\xbf" + tune_file.read_bytes())
+    assert load_problem(marked).fingerprint == problem.fingerprint
+    base = tmp_path / "base.toml"
+    base.write_bytes(BASE.read_bytes())
+    marked.write_bytes(b"\xef\xbb\xbf" + tune_file.read_text().replace(str(BASE), str(base)).encode())
+    plain = load_problem(marked).fingerprint
+    base.write_bytes(b"\xef\xbb\xbf" + BASE.read_bytes())
+    assert load_problem(marked).fingerprint == plain
 
 
 def test_cli_writes_a_loadable_tuned_scenario(tune_file, problem, tmp_path):

@@ -9,7 +9,6 @@ error is a `TuneFileError` naming the field (`[section] key: ...`).
 import dataclasses
 import hashlib
 import math
-import tomllib
 from pathlib import Path
 from typing import Annotated
 
@@ -385,10 +384,10 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
         y_max=i.y_max,
         state_max=i.state_max,
     )
-    base_text = resolved.read_text()
+    base_table, base_text = read_toml(resolved)
     # of what the files say, not how (a comment edit resumes); `text_fingerprint`, of
     # their text, is what checkpoints written before 2026-12-22 hold
-    fingerprint = hashlib.sha256((table_sha256(raw) + table_sha256(tomllib.loads(base_text))).encode()).hexdigest()[:16]
+    fingerprint = hashlib.sha256((table_sha256(raw) + table_sha256(base_table)).encode()).hexdigest()[:16]
     text_fingerprint = hashlib.sha256(((text or repr(sorted(raw.items()))) + base_text).encode()).hexdigest()[:16]
     return Problem(
         path=Path(path) if path else Path(root),
