@@ -182,12 +182,29 @@ def _avx512() -> bool:
     return "avx512f" in cpu()[1]
 
 
+class _Version(argparse.Action):
+    """`--version`: the versions a bug report needs, read from the installed packages'
+    metadata on demand (importing them would take a second)."""
+
+    PACKAGES = ("jaxadapt", "jax", "jaxlib", "diffrax", "equinox", "optax")
+
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help="print the versions and exit")
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from importlib.metadata import version
+
+        print(", ".join(f"{name} {version(name)}" for name in self.PACKAGES))
+        parser.exit()
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxadapt",
         description="Adaptive observer-based output-feedback regulation, in JAX.",
         parents=[_common(True)],
     )
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", required=True)
     common = [_common(False)]
     p = sub.add_parser("simulate", help="simulate one scenario file", parents=common)

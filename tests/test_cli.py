@@ -3,8 +3,13 @@
 
 import json
 
+import diffrax
+import equinox
+import jax
 import numpy as np
+import pytest
 
+import jaxadapt
 from jaxadapt.cli import main
 
 
@@ -114,3 +119,13 @@ def test_plots_of_a_run_stopped_at_its_first_saved_time(tmp_path):
     with np.load(tmp_path / "r.npz") as f:
         assert f["t"].shape == (1,) and str(f["status"]) == "max_steps"
     assert (tmp_path / "p" / "angles.png").stat().st_size > 1000
+
+
+def test_version_names_the_numerical_stack(capsys):
+    """`jaxadapt --version`: the installed versions of jaxadapt and what it runs on, exit 0."""
+    with pytest.raises(SystemExit) as exit_:
+        main(["--version"])
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
+    for name, module in (("jaxadapt", jaxadapt), ("jax", jax), ("diffrax", diffrax), ("equinox", equinox)):
+        assert f"{name} {module.__version__}" in out, out
