@@ -24,7 +24,8 @@ from ..files import table_sha256
 from ..filters import REALISATIONS
 from ..integrate import BATCHINGS, SOLVERS, Integrator, save_times
 from ..regulator import SWITCHES
-from ..scenario import Scenario, ScenarioError, load, read_toml
+from ..scenario import Scenario, ScenarioError, read_toml
+from ..scenario import from_dict as scenario_from_dict
 from ..schema import (
     Count,
     File,
@@ -270,7 +271,8 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
         raise ScenarioError(f"[problem] base: the path {file.problem.base!r} holds a NUL character")
     resolved = (Path(root) / file.problem.base).resolve()
     try:
-        base = load(resolved)
+        base_table, base_text = read_toml(resolved)
+        base = scenario_from_dict(base_table)
     except ScenarioError as e:
         raise ScenarioError(f"[problem] base: {e}") from None
     if base.nominal is None:
@@ -384,7 +386,6 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
         y_max=i.y_max,
         state_max=i.state_max,
     )
-    base_table, base_text = read_toml(resolved)
     # of what the files say, not how (a comment edit resumes); `text_fingerprint`, of
     # their text, is what checkpoints written before 2026-12-22 hold
     fingerprint = hashlib.sha256((table_sha256(raw) + table_sha256(base_table)).encode()).hexdigest()[:16]
