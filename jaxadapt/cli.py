@@ -208,21 +208,25 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     common = [_common(False)]
     p = sub.add_parser("simulate", help="simulate one scenario file", parents=common)
-    p.add_argument("scenario")
+    p.add_argument("scenario", help='scenario file (TOML; README, "Scenario files")')
     p.add_argument("--out", required=True, help="the .npz file to write (exactly this path, whatever its suffix)")
     p.add_argument("--plots", help="folder for PNG plots")
     p.set_defaults(func=_simulate)
     p = sub.add_parser("reproduce", help="the paper's Section 4: figures and summary.json", parents=common)
     p.add_argument("--out", default="reproduce", help="output folder (default: ./reproduce)")
     p.set_defaults(func=_reproduce)
-    for name, module, helptext in (
-        ("sweep", "sweep.cli", "batch Monte-Carlo sweep"),
-        ("tune", "tune.cli", "gradient-based tuning"),
+    for name, module, helptext, doc, writes in (
+        ("sweep", "sweep.cli", "batch Monte-Carlo sweep", "sweeps", "rollouts.csv, summary.json, plots/"),
+        ("tune", "tune.cli", "gradient-based tuning", "tuning", "tuned.toml, history.csv, loss.png, validation.md"),
     ):
         p = sub.add_parser(name, help=helptext, parents=common)
-        p.add_argument("file")
-        p.add_argument("--out", required=True)
-        p.add_argument("--resume", action="store_true")
+        p.add_argument("file", help=f"{name} file (TOML; docs/{doc}.md)")
+        p.add_argument("--out", required=True, help=f"output folder ({writes})")
+        p.add_argument(
+            "--resume",
+            action="store_true",
+            help="go on with an interrupted run in --out (refused if the file's settings changed)",
+        )
         p.add_argument(
             "--devices",
             type=int,
