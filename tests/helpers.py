@@ -20,7 +20,6 @@ from jaxadapt.cache import cacheable_checks
 from jaxadapt.plants import AbstractArm, ThreeLinkArm
 from jaxadapt.reproduce import scenario_path
 from jaxadapt.scenario import load
-from jaxadapt.unroll import batched_lapack_calls as batched_lapack_calls
 
 
 def paper_scenario(name="fig6_7"):

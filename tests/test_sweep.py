@@ -16,7 +16,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from helpers import SolvedArm, batched_lapack_calls
+from helpers import SolvedArm
 
 from jaxadapt import TwoLinkArm, cli, plant_truth
 from jaxadapt.cache import cacheable_checks
@@ -37,6 +37,7 @@ from jaxadapt.sweep import (
     wilson,
 )
 from jaxadapt.sweep.runner import _draw, _program, sweep_devices
+from jaxadapt.unroll import batched_lapack_calls
 
 REPO = Path(__file__).resolve().parents[1]
 FIG5 = REPO / "jaxadapt" / "scenarios" / "fig5.toml"

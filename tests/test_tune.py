@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import SolvedArm, batched_lapack_calls
+from helpers import SolvedArm
 from jax.dtypes import float0
 
 from jaxadapt.design import certificate_margin, matching_gain, place_observer_poles, spr_pair
@@ -40,6 +40,7 @@ from jaxadapt.tune.train import (
     loss_and_grad,
     train,
 )
+from jaxadapt.unroll import batched_lapack_calls
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ROOT / "jaxadapt" / "scenarios" / "fig5.toml"

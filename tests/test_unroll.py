@@ -5,12 +5,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import SolvedArm, batched_lapack_calls, paper_scenario, random_linear_design
+from helpers import SolvedArm, paper_scenario, random_linear_design
 
 from jaxadapt import Design, Integrator, initial_state, make_loop, simulate
 from jaxadapt.engine import simulate_batch
 from jaxadapt.sweep.samplers import Sampler, draw_batch
-from jaxadapt.unroll import Unrolled, batch_last, batch_last_vjp
+from jaxadapt.unroll import Unrolled, batch_last, batch_last_vjp, batched_lapack_calls
 
 pytestmark = pytest.mark.usefixtures("cacheable_programs")  # conftest.py
 
