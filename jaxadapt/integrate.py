@@ -91,6 +91,8 @@ class Integrator(eqx.Module):
         for name in ("rtol", "atol", "y_max", "state_max"):
             if not (getattr(self, name) > 0 and np.isfinite(getattr(self, name))):
                 raise ValueError(f"{name} must be positive and finite, got {getattr(self, name)}")
+        if not self.rtol < 1:
+            raise ValueError(f"rtol is a relative tolerance and must be below 1, got {self.rtol}")
         if self.dt is not None and not (self.dt > 0 and np.isfinite(self.dt)):
             raise ValueError(f"dt must be positive and finite, got {self.dt}")
         if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, (int, np.integer)):

@@ -27,7 +27,7 @@ from .integrate import SOLVERS, Integrator, save_times
 from .plants import PLANTS, TwoLinkArm
 from .plants.base import REQUIRED
 from .regulator import SWITCHES
-from .schema import File, NonNegative, Positive, Seed, Steps, Table, array, choice, number, parse, tagged
+from .schema import File, NonNegative, Positive, RelTol, Seed, Steps, Table, array, choice, number, parse, tagged
 
 #: the paper's observer poles for n = 4; n states get -3, -4, ..., -(n + 2)
 PAPER_OBSERVER_POLES = [-3.0, -4.0, -5.0, -6.0]
@@ -146,7 +146,7 @@ class Simulation(Table):
 
     t1: Positive = 20.0
     save_dt: Positive = 0.01
-    rtol: Positive = 1e-8
+    rtol: RelTol = 1e-8
     atol: Positive = 1e-10
     solver: choice(*sorted(SOLVERS)) = "tsit5"
     dt: Positive | None = Field(None, description="a fixed step (any solver); adaptive when absent")

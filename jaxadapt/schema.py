@@ -85,6 +85,7 @@ Count = number(positive=True, integer=True)
 Seed = number(nonnegative=True, integer=True, below=SEED_LIMIT)
 Steps = number(positive=True, integer=True, below=MAX_STEPS_LIMIT)
 Fraction = number(nonnegative=True, below=1.0)
+RelTol = number(positive=True, below=1.0, hint="a relative tolerance, such as 1e-8")
 
 
 def _numeric(value) -> bool:

@@ -41,6 +41,7 @@ def test_shipped_files_are_valid(model, path):
     [
         (ScenarioFile, {"controller": {"K0": -1.0}}, ScenarioError, "[controller] K0: must be positive, got -1.0"),
         (ScenarioFile, {"simulation": {"t1": float("inf")}}, ScenarioError, "[simulation] t1: must be finite, got inf"),
+        (ScenarioFile, {"simulation": {"rtol": 1.0}}, ScenarioError, "[simulation] rtol: must be below 1.0"),
         (ScenarioFile, {"observer": {"foo": 1}}, ScenarioError, "[observer] foo: unknown key (known: A, C, G0,"),
         (ScenarioFile, {"bogus": {}}, ScenarioError, "unknown section [bogus] (known: plant, observer,"),
         (ScenarioFile, {"simulation": 3}, ScenarioError, "[simulation]: expected a table"),
@@ -59,6 +60,7 @@ def test_shipped_files_are_valid(model, path):
         (TuneFile, {}, TuneFileError, "[problem] base: required (the base scenario file)"),
         (TuneFile, {"problem": {"base": "b.toml"}, "batch": {"resample": 1}}, TuneFileError, "[batch] resample"),
         (TuneFile, {"problem": {"base": "b.toml"}, "validate": {"sise": 1}}, TuneFileError, "[validate] sise: unknown"),
+        (TuneFile, {"problem": {"base": "b.toml"}, "validate": {"rtol": 2.0}}, TuneFileError, "[validate] rtol: must"),
     ],
 )
 def test_bad_files_are_refused_naming_the_field(model, raw, kind, message):

@@ -159,6 +159,7 @@ def test_public_functions_refuse_bad_values_by_name():
         ({"max_steps": 10.5}, "max_steps must be an integer"),
         ({"max_steps": True}, "max_steps must be an integer"),
         ({"checkpoint": "yes"}, "checkpoint must be True or False"),
+        ({"rtol": 1.0}, "rtol is a relative tolerance and must be below 1"),
     ]:
         with pytest.raises(ValueError, match=match):
             Integrator(**kwargs)

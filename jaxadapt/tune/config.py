@@ -34,6 +34,7 @@ from ..schema import (
     Fraction,
     NonNegative,
     Positive,
+    RelTol,
     Seed,
     Steps,
     Table,
@@ -133,7 +134,7 @@ class IntegratorSection(Table):
     """[integrator]: the training solve (fixed steps: the gradient runs through the engine's lockstep)."""
 
     solver: choice(*sorted(SOLVERS)) = "rk4"
-    rtol: Positive = 1e-6
+    rtol: RelTol = 1e-6
     atol: Positive = 1e-8
     dt: Positive = 0.01
     max_steps: Steps = 4000
@@ -174,7 +175,7 @@ class ValidateSection(Table):
     seed: Seed = Field(1000, description="must differ from [batch] seed")
     t1: Positive | None = Field(None, description="default: [objective] t1")
     switches: names(*SWITCHES) = ["continuous", "hard"]
-    rtol: Positive = 1e-8
+    rtol: RelTol = 1e-8
     atol: Positive = 1e-10
     max_steps: Steps = 100_000
     chunk: Count = 128
