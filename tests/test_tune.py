@@ -648,7 +648,7 @@ def test_tune_file_errors_name_the_field(patch, message):
 
 def test_settings_the_method_never_reads_are_warned_of():
     """[search] with the gradient, the optimiser's settings with a baseline: valid, but
-    unused, and said so (the CLI prints `Problem.warnings`)."""
+    unused, and said so (the CLI prints `Problem.warnings`); so is a warmup as long as the run."""
     base = {"problem": {"base": str(BASE)}, "batch": {"seed": 5}}
     assert from_dict(base).warnings == ()
     (w,) = from_dict({**base, "search": {"sigma": 0.5, "seed": 3}}).warnings
@@ -656,6 +656,9 @@ def test_settings_the_method_never_reads_are_warned_of():
     (w,) = from_dict({**base, "optimizer": {"method": "cmaes", "learning_rate": 0.1, "iterations": 40}}).warnings
     assert w.startswith("[optimizer] learning_rate: unused with [optimizer] method = 'cmaes'")
     assert from_dict({**base, "optimizer": {"method": "random"}, "search": {"sigma": 0.5}}).warnings == ()
+    (w,) = from_dict({**base, "optimizer": {"iterations": 40, "warmup": 40}}).warnings
+    assert w.startswith("[optimizer] warmup = 40 is not below iterations = 40: the learning rate rises")
+    assert from_dict({**base, "optimizer": {"iterations": 40, "warmup": 39}}).warnings == ()
 
 
 def test_curriculum_narrows_every_spread_and_then_draws_the_full_distribution(tune_file):

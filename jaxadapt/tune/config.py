@@ -403,7 +403,7 @@ def from_dict(raw: dict, root=".", path=None, text=None) -> Problem:
         objective=objective,
         integrator=integrator,
         ts=save_times(o.t1, o.save_dt),
-        warnings=_unused(file.search, p),
+        warnings=_unused(file.search, p) + _warmup(p),
     )
 
 
@@ -420,6 +420,16 @@ def _unused(s: SearchSection, p: OptimizerSection) -> tuple[str, ...]:
     section = "[search]" if p.method == "adam" else "[optimizer]"
     reader = 'the baselines (method = "random" or "cmaes")' if p.method == "adam" else 'method = "adam"'
     return (f"{section} {', '.join(given)}: unused with [optimizer] method = {p.method!r}; only {reader} read them",)
+
+
+def _warmup(p: OptimizerSection) -> tuple[str, ...]:
+    """A warmup as long as the run: valid (short trial runs), but the rate never peaks."""
+    if p.method != "adam" or not 0 < p.iterations <= p.warmup:
+        return ()
+    return (
+        f"[optimizer] warmup = {p.warmup} is not below iterations = {p.iterations}: the learning rate rises "
+        f"for the whole run and never reaches learning_rate = {p.learning_rate:g}",
+    )
 
 
 def _vector(value: np.ndarray, where: str, n: int) -> np.ndarray:
