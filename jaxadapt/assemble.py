@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._types import Array, Float, Scalar
-from .checks import check
+from .checks import check, hurwitz, positive_definite
 from .closed_loop import ClosedLoop, ClosedLoopState
 from .design import spr_pair
 from .observer import AdaptiveObserver
@@ -51,18 +51,14 @@ class Design(eqx.Module):
             undefined = name == "mu" and not isinstance(value, jax.core.Tracer) and np.all(np.isnan(value))
             if not undefined:  # mu is NaN where the SPR construction (16) fails
                 check(f"Design.{name}", value, sign)
-        if not isinstance(self.Q, jax.core.Tracer) and np.ndim(self.Q) == 2:
-            Q = np.asarray(self.Q)
-            if not (np.allclose(Q, Q.T, rtol=1e-12, atol=0) and np.all(np.linalg.eigvalsh(Q) > 0)):
-                raise ValueError("Design.Q must be symmetric positive definite")
-        for name in ("A0", "A_m"):
-            parts = (self.A, self.G0, self.C) if name == "A0" else (self.A_m,)
-            if any(isinstance(x, jax.core.Tracer) for x in parts):
-                continue
-            A, G0, C = (np.asarray(x) for x in (self.A, self.G0, self.C))  # numpy: nothing to compile
-            M = A + G0 @ C if name == "A0" else np.asarray(self.A_m)
-            if M.ndim == 2 and np.max(np.linalg.eigvals(M).real) >= 0:
-                raise ValueError(f"Design: {'A + G0 C' if name == 'A0' else 'A_m'} must be Hurwitz")
+        if np.ndim(self.Q) == 2:
+            positive_definite("Design.Q", self.Q)
+        if np.ndim(self.A_m) == 2:
+            hurwitz("Design.A_m", self.A_m)
+        parts = (self.A, self.G0, self.C)
+        if np.ndim(self.A) == 2 and not any(isinstance(x, jax.core.Tracer) for x in parts):
+            A, G0, C = (np.asarray(x) for x in parts)  # numpy: nothing to compile
+            hurwitz("Design: A + G0 C", A + G0 @ C)
 
 
 class Initial(NamedTuple):

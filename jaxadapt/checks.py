@@ -18,3 +18,30 @@ def check(where: str, value, sign: int | None = None) -> None:
         raise ValueError(f"{where} must be finite, got {value}")
     if sign is not None and not np.all(value > 0 if sign else value >= 0):
         raise ValueError(f"{where} must be {'positive' if sign else 'non-negative'}, got {value}")
+
+
+def shapes(where: str, **arrays: tuple) -> None:
+    """Refuse arrays whose shapes disagree with their specs ("n n", "m n", ...), each
+    letter one size across all of them: `shapes("f", A=(A, "n n"), C=(C, "m n"))`."""
+    sizes: dict[str, int] = {}
+    for name, (value, spec) in arrays.items():
+        shape, dims, known = np.shape(value), spec.split(), dict(sizes)
+        if len(shape) != len(dims) or any(sizes.setdefault(d, s) != s for d, s in zip(dims, shape)):
+            want = ", ".join(str(known.get(d, d)) for d in dims)
+            raise ValueError(f"{where}: {name} must have shape ({want}{',' * (len(dims) == 1)}), got {shape}")
+
+
+def hurwitz(where: str, M) -> None:
+    """Refuse a concrete matrix with an eigenvalue in the closed right half-plane."""
+    check(where, M)
+    if not isinstance(M, jax.core.Tracer) and (worst := np.max(np.linalg.eigvals(np.asarray(M)).real)) >= 0:
+        raise ValueError(f"{where} must be Hurwitz, but has an eigenvalue with real part {worst:.4g}")
+
+
+def positive_definite(where: str, M) -> None:
+    """Refuse a concrete matrix that is not symmetric positive definite."""
+    check(where, M)
+    if not isinstance(M, jax.core.Tracer):
+        M = np.asarray(M)
+        if not (np.allclose(M, M.T, rtol=1e-12, atol=0) and np.all(np.linalg.eigvalsh(M) > 0)):
+            raise ValueError(f"{where} must be symmetric positive definite")

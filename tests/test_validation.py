@@ -302,3 +302,30 @@ def test_observer_and_regulator_built_by_hand_need_hurwitz_filters():
     for kwargs, match in [({"sigma0": -0.1}, "sigma0 must be non-negative"), ({"K0": 0.0}, "K0 must be positive")]:
         with pytest.raises(ValueError, match=f"AdaptiveRegulator.{match}"):
             AdaptiveRegulator(d.A_m, d.C, **kwargs)
+
+
+def test_design_functions_refuse_bad_arguments_by_name():
+    """The public design computations check shapes always and values where concrete;
+    before, a wrong shape was jax's dot_general error and a non-Hurwitz A_m a NaN."""
+    import jaxadapt as ja
+
+    d = paper_scenario().design
+    nan = jnp.full((4, 2), jnp.nan)
+    for call, match in [
+        (lambda: ja.spr_pair(-d.A_m, d.C, d.Q), "spr_pair: A_m must be Hurwitz, but has an eigenvalue with real"),
+        (lambda: ja.spr_pair(d.A_m, d.C, -d.Q), "spr_pair: Q must be symmetric positive definite"),
+        (lambda: ja.spr_pair(d.A_m, d.C.T, d.Q), r"spr_pair: C must have shape \(m, 4\), got \(4, 2\)"),
+        (lambda: ja.matching_gain(d.A, d.C, nan, d.G0, d.A_m), "matching_gain: G must be finite"),
+        (lambda: ja.matching_gain(d.A, d.C, d.G0, d.G0[:3], d.A_m), r"matching_gain: B must have shape \(4, 2\)"),
+        (lambda: ja.arm_reference_model(jnp.eye(4), [3.0, -3, -3, -3]), "poles must have negative real parts"),
+        (lambda: ja.arm_reference_model(jnp.eye(3), [-3.0] * 3), "arm_reference_model: an arm has an even number"),
+        (lambda: ja.solve_lyapunov(jnp.eye(3), jnp.eye(2)), r"solve_lyapunov: Q must have shape \(3, 3\)"),
+        (lambda: ja.faddeev_leverrier(jnp.ones((3, 2))), r"faddeev_leverrier: A must have shape \(n, n\)"),
+        (lambda: ja.plant_truth(ja.TwoLinkArm(), d.A[:3, :3], d.C[:, :3]), r"TwoLinkArm has \(n, m\) = \(4, 2\)"),
+        (lambda: ja.to_observer_form(d.A, nan, d.C, d.A, d.C), "to_observer_form: B_p must be finite"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            call()
+    # traced (as in a tuning step), the values are the caller's: no check, no error
+    mu = jax.jit(lambda A_m: ja.spr_pair(A_m, d.C, d.Q)[2])
+    assert jnp.isnan(mu(-d.A_m)) and mu(d.A_m) > 0
