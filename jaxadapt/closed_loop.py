@@ -3,6 +3,7 @@
 from typing import NamedTuple
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -64,7 +65,14 @@ class ClosedLoop(eqx.Module):
     def init(self, plant_state, x_hat, B_hat, G_hat, K) -> ClosedLoopState:
         """The initial state, in x_hat's dtype; every filter starts at zero, as (8) and (15) require."""
         m, n = np.shape(self.observer.C)[-2:]
+        # a concrete start is checked against the plant's state size (shapes only: nothing
+        # runs); a traced one may come with a plant batched along a leading axis (tuning)
+        if isinstance(plant_state, jax.core.Tracer):
+            p = np.shape(plant_state)
+        else:
+            p = jax.eval_shape(self.plant.linearisation)[0].shape[-1:]
         for name, x, shape in (
+            ("plant_state", plant_state, p),
             ("x_hat", x_hat, (n,)),
             ("B_hat", B_hat, (n, m)),
             ("G_hat", G_hat, (n, m)),
@@ -72,6 +80,7 @@ class ClosedLoop(eqx.Module):
         ):
             if np.shape(x) != shape:
                 raise ValueError(f"init: {name} must have shape {shape}, got {np.shape(x)}")
+            check(f"init: {name}", x)
         observer = self.observer.init(x_hat, B_hat, G_hat)
         dtype = observer.x_hat.dtype
         return ClosedLoopState(jnp.asarray(plant_state, dtype), observer, self.regulator.init(K, dtype))

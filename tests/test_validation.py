@@ -3,6 +3,7 @@
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -94,9 +95,11 @@ def test_blow_up_is_reported_as_diverged_with_finite_data():
 def test_nonfinite_state_is_diverged_not_nan():
     sc = paper_scenario("fig6_7")
     loop = make_loop(sc.plant, sc.design)
-    init = sc.initial._replace(x_hat=sc.initial.x_hat.at[0].set(jnp.nan))
+    # initial_state refuses a NaN estimate (bad input); a state that overflows is data
+    state0 = initial_state(loop, sc.initial)
+    state0 = eqx.tree_at(lambda s: s.observer.x_hat, state0, state0.observer.x_hat.at[0].set(jnp.nan))
     for integrator in (sc.integrator, Integrator(solver="rk4", dt=0.01)):
-        r = simulate(loop, initial_state(loop, init), jnp.asarray(sc.ts[:101]), integrator)
+        r = simulate(loop, state0, jnp.asarray(sc.ts[:101]), integrator)
         assert int(r.status) == 1
         assert np.all(np.isfinite(np.asarray(r.states.regulator.K)))
 
@@ -174,6 +177,15 @@ def test_public_functions_refuse_bad_values_by_name():
             simulate(loop, s0, ts, sc.integrator)
     with pytest.raises(TypeError, match="integrator must be a jaxadapt.Integrator"):
         simulate(loop, s0, jnp.linspace(0.0, 1.0, 3), None)
+    with pytest.raises(TypeError, match="state0 must be a jaxadapt.ClosedLoopState, got tuple"):
+        simulate(loop, tuple(sc.initial), jnp.linspace(0.0, 1.0, 3), sc.integrator)
+    for name, change, match in [
+        ("plant", jnp.zeros(3), r"init: plant_state must have shape \(4,\), got \(3,\)"),
+        ("plant", jnp.array([0.1, jnp.nan, 0.0, 0.0]), "init: plant_state must be finite"),
+        ("B_hat", jnp.full((4, 2), jnp.inf), "init: B_hat must be finite"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            initial_state(loop, sc.initial._replace(**{name: change}))
     for bad in (7, -1, 1.5, "ok"):
         with pytest.raises(ValueError, match="is not a valid Status"):
             Status(bad)
