@@ -401,6 +401,19 @@ def test_changed_sweep_file_is_refused_on_resume(tmp_path, capsys):
     assert "sweep file changed" in capsys.readouterr().err
 
 
+def test_resume_refuses_a_change_of_engine(tmp_path, capsys):
+    """Issue 8: the manifest records the engine, and a resume under the other is
+    refused by name (the engine, not the lanes that follow from it)."""
+    path = write_sweep(tmp_path, 4)
+    out = tmp_path / "out"
+    Store(out, load_spec(path))
+    assert json.loads((out / "manifest.json").read_text())["engine"] == "unrolled"
+    with pytest.raises(ResumeError, match="manifest engine = 'unrolled', this run has 'diffrax'"):
+        Store(out, load_spec(path).with_engine("diffrax"), resume=True)
+    assert cli_main(["sweep", str(path), "--out", str(out), "--resume", "--engine", "diffrax"]) == 2
+    assert "manifest engine = 'unrolled'" in capsys.readouterr().err
+
+
 def test_a_diffrax_sweep_resumes_only_at_its_vector_width(tmp_path, monkeypatch):
     """The manifest records XLA's CPU vector width; a resume under another refuses
     the diffrax path (whose rows differ in their last bits between widths), not the

@@ -123,7 +123,7 @@ def manifest_for(spec: SweepSpec) -> dict:
 
 
 #: manifest entries that must agree for a resume (what determines the rows)
-_IDENTITY = ("format", "config_sha256", "jaxadapt_version", "x64", "seed", "chunk", "lanes", "engine", "units")
+_IDENTITY = ("format", "config_sha256", "jaxadapt_version", "x64", "engine", "seed", "chunk", "lanes", "units")
 
 
 def _write_json(path, data):
