@@ -414,6 +414,12 @@ def test_resume_refuses_a_change_of_engine(tmp_path, capsys):
     assert "manifest engine = 'unrolled'" in capsys.readouterr().err
 
 
+def test_resume_of_a_folder_with_no_sweep_says_it_starts(tmp_path, capsys):
+    Store(tmp_path / "out", load_spec(write_sweep(tmp_path, 4)), resume=True)
+    assert "nothing to resume in" in capsys.readouterr().err
+    assert (tmp_path / "out" / "manifest.json").exists()
+
+
 def test_a_diffrax_sweep_resumes_only_at_its_vector_width(tmp_path, monkeypatch):
     """The manifest records XLA's CPU vector width; a resume under another refuses
     the diffrax path (whose rows differ in their last bits between widths), not the

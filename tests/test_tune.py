@@ -785,3 +785,12 @@ def test_tuned_constants_that_make_no_scenario_are_not_written(problem, tmp_path
     tuned = write_tuned(tmp_path, problem, problem.tunable)  # the defaults: written and loaded
     assert [p.name for p in tmp_path.iterdir()] == ["tuned.toml"]
     np.testing.assert_allclose(tuned.design.G0, problem.base.design.G0, rtol=1e-9)
+
+
+def test_resume_of_a_folder_with_no_checkpoint_says_it_starts(tmp_path, capsys):
+    from jaxadapt.tune.train import check_fresh
+
+    check_fresh(tmp_path, resume=True)
+    assert "nothing to resume in" in capsys.readouterr().err
+    check_fresh(tmp_path, resume=False)
+    assert capsys.readouterr().err == ""

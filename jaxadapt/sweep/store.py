@@ -179,6 +179,8 @@ class Store:
                     "command's outputs, or a sweep whose manifest was removed); choose another --out, or pass "
                     "--resume to recompute it in place"
                 )
+            if resume:
+                self._log(f"nothing to resume in {self.out} (no {MANIFEST}): starting the sweep")
             self.manifest = {
                 **want,
                 "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),

@@ -211,6 +211,8 @@ def check_fresh(out, resume: bool, method: str = "adam") -> None:
             f"{out} holds {clash[0]}, the checkpoint of another [optimizer] method than "
             f"{method!r}; choose another --out"
         )
+    if resume and not found:
+        print(f"jaxadapt: nothing to resume in {out} (no checkpoint): starting the run", file=sys.stderr, flush=True)
 
 
 def _save_checkpoint(out: Path, problem: Problem, iteration: int, params, opt_state, history: list[dict]):
