@@ -20,15 +20,18 @@ def check(where: str, value, sign: int | None = None) -> None:
         raise ValueError(f"{where} must be {'positive' if sign else 'non-negative'}, got {value}")
 
 
-def shapes(where: str, **arrays: tuple) -> None:
+def arguments(where: str, *, finite: bool = True, **arrays: tuple) -> None:
     """Refuse arrays whose shapes disagree with their specs ("n n", "m n", ...), each
-    letter one size across all of them: `shapes("f", A=(A, "n n"), C=(C, "m n"))`."""
+    letter one size across all of them (`arguments("f", A=(A, "n n"), C=(C, "m n"))`),
+    and, with `finite`, concrete ones that are not real and finite (`check`)."""
     sizes: dict[str, int] = {}
     for name, (value, spec) in arrays.items():
         shape, dims, known = np.shape(value), spec.split(), dict(sizes)
         if len(shape) != len(dims) or any(sizes.setdefault(d, s) != s for d, s in zip(dims, shape)):
             want = ", ".join(str(known.get(d, d)) for d in dims)
             raise ValueError(f"{where}: {name} must have shape ({want}{',' * (len(dims) == 1)}), got {shape}")
+        if finite:
+            check(f"{where}: {name}", value)
 
 
 def hurwitz(where: str, M) -> None:

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._types import Array, Float, Scalar
-from .checks import check, hurwitz, positive_definite, shapes
+from .checks import arguments, hurwitz, positive_definite
 
 
 def _blocks(C: Float[Array, "m n"]) -> list[int]:
@@ -101,10 +101,7 @@ def to_observer_form(A_p, B_p, C_p, A, C) -> tuple[Float[Array, "n m"], Float[Ar
     blocks have the same size (the arm: 2 and 2); otherwise the family of
     equivalent (G, B) is not a point and the minimum-norm member is returned
     (it has the same transfer matrix)."""
-    arrays = dict(A_p=(A_p, "n n"), B_p=(B_p, "n m"), C_p=(C_p, "m n"), A=(A, "n n"), C=(C, "m n"))
-    shapes("to_observer_form", **arrays)
-    for name, (value, _) in arrays.items():
-        check(f"to_observer_form: {name}", value)
+    arguments("to_observer_form", A_p=(A_p, "n n"), B_p=(B_p, "n m"), C_p=(C_p, "m n"), A=(A, "n n"), C=(C, "m n"))
     return _to_observer_form(A_p, B_p, C_p, A, C)
 
 
@@ -127,11 +124,9 @@ def _to_observer_form(A_p, B_p, C_p, A, C):
 def plant_truth(plant, A, C) -> tuple[Float[Array, "n m"], Float[Array, "n m"], Float[Array, "n n"]]:
     """A plant's true (G, B, T) in the observer's coordinates (an arm: linearised at
     the upright), as one compiled program."""
-    shapes("plant_truth", A=(A, "n n"), C=(C, "m n"))
+    arguments("plant_truth", A=(A, "n n"), C=(C, "m n"))
     if plant.size is not None and tuple(plant.size) != (np.shape(A)[0], np.shape(C)[0]):
         raise ValueError(f"plant_truth: {type(plant).__name__} has (n, m) = {plant.size}, A and C {np.shape(C)[::-1]}")
-    check("plant_truth: A", A)
-    check("plant_truth: C", C)
     return _plant_truth(plant, A, C)
 
 
@@ -145,11 +140,9 @@ def arm_reference_model(T: Float[Array, "n n"], poles) -> Float[Array, "n n"]:
     (joint i: poles[2i : 2i + 2]), written in the observer's coordinates
     x = T (q, q'). Matchable for every arm: rows of A + G C that B cannot reach
     are kept automatically."""
-    shapes("arm_reference_model", T=(T, "n n"), poles=(poles, "n"))
+    arguments("arm_reference_model", T=(T, "n n"), poles=(poles, "n"))
     if np.shape(T)[0] % 2:
         raise ValueError(f"arm_reference_model: an arm has an even number of states, T has shape {np.shape(T)}")
-    check("arm_reference_model: T", T)
-    check("arm_reference_model: poles", poles)
     if not isinstance(poles, jax.core.Tracer) and np.max(np.real(poles)) >= 0:
         raise ValueError(f"arm_reference_model: poles must have negative real parts, got {np.asarray(poles)}")
     return _arm_reference_model(T, poles)
@@ -168,10 +161,7 @@ def _arm_reference_model(T, poles):
 
 def matching_gain(A, C, G, B, A_m) -> tuple[Float[Array, "m n"], Scalar]:
     """K* = B^+ (A_m - A - G C) of (11) and the residual ||A + G C + B K* - A_m||_F."""
-    arrays = dict(A=(A, "n n"), C=(C, "m n"), G=(G, "n m"), B=(B, "n m"), A_m=(A_m, "n n"))
-    shapes("matching_gain", **arrays)
-    for name, (value, _) in arrays.items():
-        check(f"matching_gain: {name}", value)
+    arguments("matching_gain", A=(A, "n n"), C=(C, "m n"), G=(G, "n m"), B=(B, "n m"), A_m=(A_m, "n n"))
     return _matching_gain(A, C, G, B, A_m)
 
 
@@ -184,7 +174,7 @@ def _matching_gain(A, C, G, B, A_m):
 
 def solve_lyapunov(A: Float[Array, "n n"], Q: Float[Array, "n n"]) -> Float[Array, "n n"]:
     """P with A^T P + P A = -Q (Kronecker solve; fine for small n, differentiable)."""
-    shapes("solve_lyapunov", A=(A, "n n"), Q=(Q, "n n"))
+    arguments("solve_lyapunov", finite=False, A=(A, "n n"), Q=(Q, "n n"))
     n = A.shape[0]
     eye = jnp.eye(n)
     lhs = jnp.kron(eye, A.T) + jnp.kron(A.T, eye)
@@ -196,9 +186,8 @@ def spr_pair(A_m, C, Q) -> tuple[Float[Array, "n n"], Float[Array, "n m"], Scala
     """The SPR construction of (16): P from A_m^T P + P A_m = -Q, D = P^-1 C^T,
     and the supremum of admissible mu, lambda_min(P^-1/2 Q P^-1/2) / 2. It needs A_m
     Hurwitz and Q > 0 (checked where concrete; traced, a violation gives NaN)."""
-    shapes("spr_pair", A_m=(A_m, "n n"), C=(C, "m n"), Q=(Q, "n n"))
+    arguments("spr_pair", A_m=(A_m, "n n"), C=(C, "m n"), Q=(Q, "n n"))
     hurwitz("spr_pair: A_m", A_m)
-    check("spr_pair: C", C)
     positive_definite("spr_pair: Q", Q)
     return _spr_pair(A_m, C, Q)
 
@@ -280,7 +269,15 @@ class Certificate(eqx.Module):
 def certificate_margin(P, mu, C, sigma0, Yi: Float[Array, "n n n"], B_hat, K) -> Scalar:
     """The margin of Theorem 3's condition (35) at one instant (see `Certificate`).
     Positive means the certificate holds at that instant."""
-    shapes("certificate_margin", P=(P, "n n"), C=(C, "m n"), Yi=(Yi, "n n n"), B_hat=(B_hat, "n m"), K=(K, "m n"))
+    arguments(
+        "certificate_margin",
+        finite=False,
+        P=(P, "n n"),
+        C=(C, "m n"),
+        Yi=(Yi, "n n n"),
+        B_hat=(B_hat, "n m"),
+        K=(K, "m n"),
+    )
     return Certificate(P, mu, C, sigma0)(C, Yi, B_hat, K)
 
 

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._types import Array, Float
-from .checks import check, shapes
+from .checks import arguments
 
 REALISATIONS = ("full", "reduced")
 
@@ -23,8 +23,7 @@ REALISATIONS = ("full", "reduced")
 def faddeev_leverrier(A: Float[Array, "n n"]) -> tuple[Float[Array, " n"], Float[Array, "n n n"]]:
     """Coefficients a_1..a_n of det(sI - A) = s^n + a_1 s^(n-1) + ... + a_n, and
     the matrices N_0..N_{n-1} with adj(sI - A) = sum_k N_k s^(n-1-k)."""
-    shapes("faddeev_leverrier", A=(A, "n n"))
-    check("faddeev_leverrier: A", A)
+    arguments("faddeev_leverrier", A=(A, "n n"))
     n = A.shape[0]
     eye = jnp.eye(n, dtype=A.dtype)
     N, coeffs, Nk = [], [], eye
