@@ -74,9 +74,6 @@ class Initial(NamedTuple):
 def make_loop(plant: AbstractPlant, design: Design) -> ClosedLoop:
     """The closed loop of `plant` under `design`; their sizes (n, m) must agree."""
     d = design
-    n, m = np.shape(d.A)[-1], np.shape(d.C)[-2]
-    if plant.size is not None and tuple(plant.size) != (n, m):
-        raise ValueError(f"make_loop: {type(plant).__name__} has (n, m) = {tuple(plant.size)}, the design {(n, m)}")
     return ClosedLoop(
         plant,
         AdaptiveObserver(d.A, d.C, d.G0, d.gamma_theta, realisation=d.realisation),

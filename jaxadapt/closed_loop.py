@@ -56,7 +56,11 @@ class ClosedLoop(eqx.Module):
     excitation: Multisine | None = None
 
     def __check_init__(self):
-        m = np.shape(self.observer.C)[-2]
+        m, n = np.shape(self.observer.C)[-2:]
+        regulator = np.shape(self.regulator.C)[:-3:-1]  # its (n, m)
+        for name, size in ((type(self.plant).__name__, self.plant.size), ("the regulator", regulator)):
+            if size is not None and tuple(size) != (n, m):
+                raise ValueError(f"ClosedLoop: {name} has (n, m) = {tuple(size)}, the observer {(n, m)}")
         if self.excitation is not None and np.shape(self.excitation.amplitudes)[0] != m:
             raise ValueError(
                 f"excitation: amplitudes must have m = {m} rows, got {np.shape(self.excitation.amplitudes)}"

@@ -137,7 +137,7 @@ def test_public_constructors_validate():
 def test_public_functions_refuse_bad_values_by_name():
     """What the file loader refuses is refused by the Python constructors too, where
     the values are concrete (a tuning step builds its Design from traced constants)."""
-    from jaxadapt import Design, Status, ThreeLinkArm, TwoLinkArm
+    from jaxadapt import AdaptiveRegulator, ClosedLoop, Design, Status, ThreeLinkArm, TwoLinkArm
 
     sc = paper_scenario()
     d = sc.design
@@ -154,8 +154,11 @@ def test_public_functions_refuse_bad_values_by_name():
     ]:
         with pytest.raises(ValueError, match=match):
             Design(**{**fields, **change})
-    with pytest.raises(ValueError, match=r"ThreeLinkArm has \(n, m\) = \(6, 3\), the design \(4, 2\)"):
+    with pytest.raises(ValueError, match=r"ThreeLinkArm has \(n, m\) = \(6, 3\), the observer \(4, 2\)"):
         make_loop(ThreeLinkArm(), d)
+    loop = make_loop(TwoLinkArm(), d)
+    with pytest.raises(ValueError, match=r"ClosedLoop: the regulator has \(n, m\) = \(6, 3\), the observer \(4, 2\)"):
+        ClosedLoop(loop.plant, loop.observer, AdaptiveRegulator(-jnp.eye(6), jnp.eye(3, 6)))
     with pytest.raises(ValueError, match="TwoLinkArm.M1 must be real numbers"):
         TwoLinkArm(M1=1 + 1j)
     for kwargs, match in [
