@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._types import Array, Float, Scalar
-from .checks import check, hurwitz, positive_definite
+from .checks import arguments, check, hurwitz, positive_definite
 from .closed_loop import ClosedLoop, ClosedLoopState
 from .design import spr_pair
 from .observer import AdaptiveObserver
@@ -40,11 +40,8 @@ class Design(eqx.Module):
     def __check_init__(self):
         if self.switch not in SWITCHES:
             raise ValueError(f"Design.switch must be one of {SWITCHES}, got {self.switch!r}")
-        n, m = np.shape(self.A)[-1], np.shape(self.C)[-2]
-        shapes = {"A": (n, n), "C": (m, n), "G0": (n, m), "A_m": (n, n), "Q": (n, n)}
-        for name, shape in shapes.items():
-            if np.shape(getattr(self, name))[-len(shape) :] != shape:
-                raise ValueError(f"Design.{name} must have shape {shape}, got {np.shape(getattr(self, name))}")
+        shapes = {"A": "n n", "C": "m n", "G0": "n m", "A_m": "n n", "Q": "n n"}
+        arguments("Design.", finite=False, batch=True, **{k: (getattr(self, k), v) for k, v in shapes.items()})
         signs = {**dict.fromkeys(shapes), "gamma_theta": 0, "gamma_k": 0, "sigma0": 0, "K0": 1, "mu": 1}
         for name, sign in signs.items():
             value = getattr(self, name)

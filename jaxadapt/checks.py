@@ -20,18 +20,22 @@ def check(where: str, value, sign: int | None = None) -> None:
         raise ValueError(f"{where} must be {'positive' if sign else 'non-negative'}, got {value}")
 
 
-def arguments(where: str, *, finite: bool = True, **arrays: tuple) -> None:
+def arguments(where: str, *, finite: bool = True, batch: bool = False, **arrays: tuple) -> None:
     """Refuse arrays whose shapes disagree with their specs ("n n", "m n", ...), each
     letter one size across all of them (`arguments("f", A=(A, "n n"), C=(C, "m n"))`),
-    and, with `finite`, concrete ones that are not real and finite (`check`)."""
+    and, with `finite`, concrete ones that are not real and finite (`check`). With
+    `batch`, leading axes before the spec's are allowed (a batch of modules). A `where`
+    ending in "." names fields (`Design.A`), any other arguments (`spr_pair: A_m`)."""
     sizes: dict[str, int] = {}
     for name, (value, spec) in arrays.items():
+        name = f"{where}{name}" if where.endswith(".") else f"{where}: {name}"
         shape, dims, known = np.shape(value), spec.split(), dict(sizes)
-        if len(shape) != len(dims) or any(sizes.setdefault(d, s) != s for d, s in zip(dims, shape)):
+        tail = shape[-len(dims) :] if batch else shape
+        if len(tail) != len(dims) or any(sizes.setdefault(d, s) != s for d, s in zip(dims, tail)):
             want = ", ".join(str(known.get(d, d)) for d in dims)
-            raise ValueError(f"{where}: {name} must have shape ({want}{',' * (len(dims) == 1)}), got {shape}")
+            raise ValueError(f"{name} must have shape ({want}{',' * (len(dims) == 1)}), got {shape}")
         if finite:
-            check(f"{where}: {name}", value)
+            check(name, value)
 
 
 def hurwitz(where: str, M) -> None:

@@ -10,12 +10,10 @@ These are the observer's X_j of (8) (A = A0, s = w) and the regulator's Y_i of
 """
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ._types import Array, Float
-from .checks import arguments
+from .checks import arguments, hurwitz
 
 REALISATIONS = ("full", "reduced")
 
@@ -47,9 +45,8 @@ class FilterBank(eqx.Module):
     def __init__(self, A, realisation: str = "full"):
         if realisation not in REALISATIONS:
             raise ValueError(f"realisation must be one of {REALISATIONS}, got {realisation!r}")
-        if not isinstance(A, jax.core.Tracer) and np.ndim(A) == 2:  # where concrete: traced A is the caller's
-            if not np.all(np.isfinite(np.asarray(A))) or np.max(np.linalg.eigvals(np.asarray(A)).real) >= 0:
-                raise ValueError("FilterBank: the filters' matrix (A + G0 C, or A_m) must be Hurwitz")
+        arguments("FilterBank.", batch=True, A=(A, "n n"))
+        hurwitz("FilterBank: the filters' matrix (A + G0 C, or A_m)", A)  # where concrete: traced A is the caller's
         self.A = jnp.asarray(A)
         self.realisation = realisation
         if realisation == "reduced":

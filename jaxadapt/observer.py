@@ -6,7 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from ._types import Array, Float, Scalar
-from .checks import check
+from .checks import arguments, check
 from .filters import FilterBank
 
 
@@ -39,6 +39,7 @@ class AdaptiveObserver(eqx.Module):
     filters: FilterBank
 
     def __init__(self, A, C, G0, gamma=1.0, realisation: str = "full"):
+        arguments("AdaptiveObserver.", batch=True, A=(A, "n n"), C=(C, "m n"), G0=(G0, "n m"))
         self.A, self.C, self.G0 = jnp.asarray(A), jnp.asarray(C), jnp.asarray(G0)
         check("AdaptiveObserver.gamma", gamma, 0)
         self.gamma = jnp.asarray(gamma)

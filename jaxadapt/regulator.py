@@ -6,7 +6,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from ._types import Array, Float, Scalar
-from .checks import check
+from .checks import arguments, check
 from .design import safe_sqrt
 from .filters import FilterBank
 from .switching import SWITCH_RULES, SWITCHES, AbstractSwitch
@@ -42,6 +42,7 @@ class AdaptiveRegulator(eqx.Module):
     def __init__(self, A_m, C, gamma=1.0, sigma0=0.1, K0=300.0, switch="continuous", realisation="full"):
         if switch not in SWITCHES:
             raise ValueError(f"switch must be one of {SWITCHES}, got {switch!r}")
+        arguments("AdaptiveRegulator.", batch=True, A_m=(A_m, "n n"), C=(C, "m n"))
         self.A_m, self.C = jnp.asarray(A_m), jnp.asarray(C)
         for name, value, sign in (("gamma", gamma, 0), ("sigma0", sigma0, 0), ("K0", K0, 1)):
             check(f"AdaptiveRegulator.{name}", value, sign)

@@ -304,7 +304,7 @@ def test_a_fixed_step_longer_than_the_save_interval_warns():
 
 
 def test_observer_and_regulator_built_by_hand_need_hurwitz_filters():
-    from jaxadapt import AdaptiveObserver, AdaptiveRegulator
+    from jaxadapt import AdaptiveObserver, AdaptiveRegulator, FilterBank
 
     d = paper_scenario().design
     with pytest.raises(ValueError, match="must be Hurwitz"):
@@ -312,6 +312,13 @@ def test_observer_and_regulator_built_by_hand_need_hurwitz_filters():
     with pytest.raises(ValueError, match="must be Hurwitz"):
         AdaptiveRegulator(jnp.eye(4), d.C)
     assert AdaptiveObserver(d.A, d.C, d.G0).A0.shape == (4, 4)
+    for build, match in [
+        (lambda: AdaptiveObserver(d.A, d.C, d.G0[:3]), r"AdaptiveObserver.G0 must have shape \(4, 2\), got \(3, 2\)"),
+        (lambda: AdaptiveRegulator(d.A_m, d.C[:, :3]), r"AdaptiveRegulator.C must have shape \(m, 4\), got \(2, 3\)"),
+        (lambda: FilterBank(jnp.ones((3, 2))), r"FilterBank.A must have shape \(n, n\), got \(3, 2\)"),
+    ]:
+        with pytest.raises(ValueError, match=match):  # before: jax's broadcasting error, or accepted
+            build()
     with pytest.raises(ValueError, match="AdaptiveObserver.gamma must be non-negative"):
         AdaptiveObserver(d.A, d.C, d.G0, gamma=-1.0)
     for kwargs, match in [({"sigma0": -0.1}, "sigma0 must be non-negative"), ({"K0": 0.0}, "K0 must be positive")]:
