@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import paper_scenario
+from hypothesis import given
+from hypothesis import strategies as st
 
 from jaxadapt import Integrator, initial_state, make_loop, simulate
 from jaxadapt.scenario import ScenarioError, from_dict, load
@@ -351,3 +353,39 @@ def test_design_functions_refuse_bad_arguments_by_name():
     # traced (as in a tuning step), the values are the caller's: no check, no error
     mu = jax.jit(lambda A_m: ja.spr_pair(A_m, d.C, d.Q)[2])
     assert jnp.isnan(mu(-d.A_m)) and mu(d.A_m) > 0
+
+
+_SPECS = st.lists(st.lists(st.sampled_from("nmk"), min_size=1, max_size=3).map(" ".join), min_size=1, max_size=4)
+
+
+@given(_SPECS, st.data())
+def test_arguments_accepts_consistent_shapes_and_names_the_first_conflict(specs, data):
+    """`jaxadapt.checks.arguments` against a direct statement of its rule: the first
+    array whose shape, with those before it, gives a letter two sizes (or has
+    another number of axes than its spec) is named; consistent shapes pass."""
+    from jaxadapt.checks import arguments
+
+    sizes = {d: data.draw(st.integers(1, 4)) for d in "nmk"}
+    arrays = {}
+    for i, spec in enumerate(specs):
+        shape = [sizes[d] for d in spec.split()]
+        if data.draw(st.booleans()):  # perturb one axis, or the number of axes
+            j = data.draw(st.integers(0, len(shape)))
+            shape = shape[:j] + [data.draw(st.integers(1, 5))] + shape[j + 1 :]
+        arrays[f"x{i}"] = (np.zeros(shape), spec)
+    bound, culprit = {}, None
+    for name, (value, spec) in arrays.items():
+        pairs = list(zip(spec.split(), value.shape))
+        if (
+            value.ndim != len(pairs)
+            or any(bound.get(d, s) != s for d, s in pairs)
+            or len(dict(pairs)) < len(set(pairs))
+        ):
+            culprit = name
+            break
+        bound.update(pairs)
+    if culprit is None:
+        arguments("f", finite=False, **arrays)
+    else:
+        with pytest.raises(ValueError, match=f"^f: {culprit} must have shape"):
+            arguments("f", finite=False, **arrays)
