@@ -31,7 +31,7 @@ def _simulate(args):
 
     scenario = load(args.scenario)
     check_file(args.out, "--out", inputs=[args.scenario])
-    if args.plots:
+    if args.plots is not None:  # an empty --plots is refused, not taken for no plots
         from . import plots
 
         check_dir(args.plots, "--plots", files=[f"{name}.png" for name in plots.FIGURES])

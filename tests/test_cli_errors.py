@@ -316,14 +316,19 @@ def test_bad_input(case, extra, command, code, words, tmp_path, monkeypatch, cap
     assert _snapshot(tmp_path) == before  # nothing written, no temporary file left
 
 
-@pytest.mark.parametrize("command", ["simulate s.toml --out", "sweep sweep.toml --out", "reproduce --out"])
+@pytest.mark.parametrize(
+    "command",
+    ["simulate s.toml --out", "sweep sweep.toml --out", "reproduce --out", "simulate s.toml --out r.npz --plots"],
+)
 def test_empty_out_is_refused(command, tmp_path, monkeypatch, capsys):
-    """`--out ""` (an unset variable in a script) would write into the working folder."""
+    """`--out ""` (an unset variable in a script) would write into the working folder;
+    an empty `--plots` was taken for no plots."""
     _setup(tmp_path, {})
     monkeypatch.chdir(tmp_path)
     before = _snapshot(tmp_path)
     assert cli.main([*command.split(), ""]) == 2
-    assert capsys.readouterr().err.strip() == "jaxadapt: error: --out: empty path; name the output"
+    option = command.split()[-1]
+    assert capsys.readouterr().err.strip() == f"jaxadapt: error: {option}: empty path; name the output"
     assert _snapshot(tmp_path) == before
 
 
