@@ -125,6 +125,8 @@ def _host_devices(args) -> str | None:
             return f"XLA_FLAGS: {flag!r} is not an XLA flag (they read --xla_NAME=VALUE)"
     if name := _unknown_xla_flag(os.environ.get("XLA_FLAGS", "").split()):
         return f"XLA_FLAGS: --{name} is not a flag of this jaxlib's XLA (a misspelt or retired name?)"
+    if why := _bad_device_count():
+        return why
     if args.command not in ("sweep", "tune"):
         return None
     cores = os.cpu_count() or 1
@@ -141,6 +143,21 @@ def _host_devices(args) -> str | None:
 
         with contextlib.suppress(RuntimeError):  # an in-process caller's backend has started
             jax.config.update("jax_num_cpu_devices", count)
+    return None
+
+
+def _bad_device_count() -> str | None:
+    """A host device count the CPU backend cannot start with (XLA aborts on a count that
+    is no integer, printing its every flag; a count of 0 fails the backend's start)."""
+    for flag in os.environ.get("XLA_FLAGS", "").split():
+        if flag.startswith("--xla_force_host_platform_device_count="):
+            value = flag.split("=", 1)[1]
+            if not (value.isdigit() and int(value) > 0):
+                return f"XLA_FLAGS: --xla_force_host_platform_device_count must be a positive integer, got {value!r}"
+    value = os.environ.get("JAX_NUM_CPU_DEVICES", "").strip()
+    with contextlib.suppress(ValueError):  # not an integer: jax's own message names it at import
+        if value and (int(value) == 0 or int(value) < -1):
+            return f"JAX_NUM_CPU_DEVICES: must be a positive integer (or -1, jax's default), got {value!r}"
     return None
 
 

@@ -683,3 +683,23 @@ def test_atomic_write_refuses_the_savez_pitfall(tmp_path):
     with pytest.raises(RuntimeError, match="np.savez appends"):
         atomic_write(tmp_path / "plainname", lambda tmp: np.savez(tmp, x=np.zeros(3)))
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "name, value, words",
+    [
+        ("XLA_FLAGS", "--xla_force_host_platform_device_count=0", "device_count must be a positive integer, got '0'"),
+        ("XLA_FLAGS", "--xla_force_host_platform_device_count=two", "a positive integer, got 'two'"),
+        ("JAX_NUM_CPU_DEVICES", "0", "JAX_NUM_CPU_DEVICES: must be a positive integer (or -1, jax's default)"),
+    ],
+)
+def test_a_host_device_count_the_backend_cannot_start_with_is_named(name, value, words, monkeypatch):
+    """Before: a count of 0 failed the backend's start ('Could not determine
+    process_index', exit 1), and one that is no integer made XLA abort, printing its
+    every flag."""
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.setenv(name, value)
+    for command in ("simulate", "sweep"):
+        assert words in cli._host_devices(Namespace(command=command, devices=None))
+    monkeypatch.setenv(name, "-1" if name == "JAX_NUM_CPU_DEVICES" else "--xla_force_host_platform_device_count=2")
+    assert cli._host_devices(Namespace(command="simulate")) is None
