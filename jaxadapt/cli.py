@@ -120,12 +120,13 @@ def _host_devices(args) -> str | None:
     use one device per core unless `--devices N`, which also wins over the user's
     `XLA_FLAGS` count and `JAX_NUM_CPU_DEVICES`. Returns an error message or None
     (also for an `XLA_FLAGS` entry that is no XLA flag, which XLA would abort on)."""
-    for flag in os.environ.get("XLA_FLAGS", "").split():
+    given = os.environ.get("XLA_FLAGS", "").split()
+    for flag in given:
         if flag.startswith("-") and not flag.startswith("--xla_"):  # not checked: a quoted value's words
             return f"XLA_FLAGS: {flag!r} is not an XLA flag (they read --xla_NAME=VALUE)"
-    if name := _unknown_xla_flag(os.environ.get("XLA_FLAGS", "").split()):
+    if name := _unknown_xla_flag(given):
         return f"XLA_FLAGS: --{name} is not a flag of this jaxlib's XLA (a misspelt or retired name?)"
-    if why := _bad_device_count():
+    if why := _bad_device_count(given):
         return why
     if args.command not in ("sweep", "tune"):
         return None
@@ -146,10 +147,11 @@ def _host_devices(args) -> str | None:
     return None
 
 
-def _bad_device_count() -> str | None:
-    """A host device count the CPU backend cannot start with (XLA aborts on a count that
-    is no integer, printing its every flag; a count of 0 fails the backend's start)."""
-    for flag in os.environ.get("XLA_FLAGS", "").split():
+def _bad_device_count(flags: list[str]) -> str | None:
+    """A host device count (in `flags`, XLA_FLAGS' entries, or JAX_NUM_CPU_DEVICES) the
+    CPU backend cannot start with (XLA aborts on a count that is no integer, printing its
+    every flag; a count of 0 fails the backend's start)."""
+    for flag in flags:
         if flag.startswith("--xla_force_host_platform_device_count="):
             value = flag.split("=", 1)[1]
             if not (value.isdigit() and int(value) > 0):

@@ -212,11 +212,13 @@ def simulate(
     raises at run time (forward mode: NaN tangents). See docs/tuning.md,
     "Reverse mode and terminating events".
     """
-    for name, value, kind in (("loop", loop, ClosedLoop), ("state0", state0, ClosedLoopState)):
+    for name, value, kind in (
+        ("loop", loop, ClosedLoop),
+        ("state0", state0, ClosedLoopState),
+        ("integrator", integrator, Integrator),
+    ):
         if not isinstance(value, kind):
             raise TypeError(f"{name} must be a jaxadapt.{kind.__name__}, got {type(value).__name__}")
-    if not isinstance(integrator, Integrator):
-        raise TypeError(f"integrator must be a jaxadapt.Integrator, got {type(integrator).__name__}")
     ts = jnp.asarray(ts)
     check_save_times(ts)
     fixed = integrator.dt is not None

@@ -424,7 +424,7 @@ def _unused(s: SearchSection, p: OptimizerSection) -> tuple[str, ...]:
 
 def _warmup(p: OptimizerSection) -> tuple[str, ...]:
     """A warmup as long as the run: valid (short trial runs), but the rate never peaks."""
-    if p.method != "adam" or not 0 < p.iterations <= p.warmup:
+    if p.method != "adam" or p.warmup < p.iterations:
         return ()
     return (
         f"[optimizer] warmup = {p.warmup} is not below iterations = {p.iterations}: the learning rate rises "
