@@ -405,9 +405,11 @@ def test_resume_refuses_a_change_of_engine(tmp_path, capsys):
     """Issue 8: the manifest records the engine, and a resume under the other is
     refused by name (the engine, not the lanes that follow from it)."""
     path = write_sweep(tmp_path, 4)
+    path.write_text(path.read_text().replace("lanes = 4\n", ""))  # each engine's default lanes, which differ
     out = tmp_path / "out"
     Store(out, load_spec(path))
-    assert json.loads((out / "manifest.json").read_text())["engine"] == "unrolled"
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["engine"] == "unrolled" and manifest["lanes"] != load_spec(path).with_engine("diffrax").lanes
     with pytest.raises(ResumeError, match="manifest engine = 'unrolled', this run has 'diffrax'"):
         Store(out, load_spec(path).with_engine("diffrax"), resume=True)
     assert cli_main(["sweep", str(path), "--out", str(out), "--resume", "--engine", "diffrax"]) == 2
