@@ -7,5 +7,9 @@ import lazy_loader
 # jaxadapt` and the command line then start without jax, so that the command reports a bad
 # `JAX_*` value, or a bad argument, in one line before jax is ever imported. Type checkers
 # read the stub.
-__getattr__, __dir__, __all__ = lazy_loader.attach_stub(__name__, __file__)
+__getattr__, _public, __all__ = lazy_loader.attach_stub(__name__, __file__)
 __version__ = "0.1.0"
+
+
+def __dir__() -> list[str]:
+    return [*_public(), "__version__"]

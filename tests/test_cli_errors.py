@@ -536,7 +536,7 @@ def test_the_package_imports_jax_on_first_use():
         "assert jaxadapt.simulate is jaxadapt.integrate.simulate\n"
         "for name in jaxadapt.__all__:\n"
         "    assert getattr(jaxadapt, name).__name__ == name, name\n"
-        "assert set(jaxadapt.__all__) <= set(dir(jaxadapt))\n"
+        "assert {*jaxadapt.__all__, '__version__'} <= set(dir(jaxadapt)), dir(jaxadapt)\n"
     )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr

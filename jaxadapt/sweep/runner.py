@@ -26,6 +26,7 @@ makes a sample's row bitwise the same for any chunk size and device count.
 
 import concurrent.futures
 import functools
+import importlib
 import os
 from collections.abc import Callable
 from typing import NamedTuple
@@ -334,13 +335,14 @@ class Runner:
         values = tuple(jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=rep) for v in map(jnp.asarray, values))
         return lowered_program(program, (*shapes, jax.ShapeDtypeStruct((d,), np.int32, sharding=batch), values), key)
 
-    def prepare(self, units, draws=()) -> None:
+    def prepare(self, units, draws=(), idle: Callable[[], None] | None = None) -> None:
         """Compile the engine programs of `units` ((case, controller) pairs) before the
         first chunk: each is lowered (or loaded, `engine_lowered`) while the one before
         compiles, and the compiles run side by side, so that on a cold cache they share
         the machine's cores. The samplers compile first, and `draws` ((case, indices)
         pairs, kept for the chunks: `draw`) are drawn meanwhile, in this thread, for
-        as long as a compile runs."""
+        as long as a compile runs; then `idle` is called, in this thread, if one still
+        runs (the sweep imports its plotting there)."""
         futures = {}
         firsts = {}  # a case per distinct sampler program: cases of the same shapes share one
         for case, _ in units:
@@ -364,6 +366,8 @@ class Runner:
                 if all(f.done() for f in futures.values()):
                     break  # the rest are drawn when their calls come
                 self.draw(case, indices)
+            if idle is not None and not all(f.done() for f in futures.values()):
+                idle()
             self._compiled.update({program: f.result() for program, f in futures.items()})
         finally:  # interrupted: do not wait for the compiles
             pool.shutdown(wait=False, cancel_futures=True)
@@ -485,7 +489,9 @@ def run_sweep(
         groups = list(_groups(todo, runner.capacity))
         if units and spec.engine == "unrolled":
             bar.set_postfix_str(f"compiling {len(units)} program(s), or loading them from the cache")
-            runner.prepare(units.values(), _first_draws(groups))
+            # matplotlib's import (about 0.4 s) made while a cold compile runs, not after the rollouts
+            idle = functools.partial(importlib.import_module, ".plots", __package__) if plots else None
+            runner.prepare(units.values(), _first_draws(groups), idle)
             bar.unpause()  # the rate and the time left count the rollouts only
         for group in groups:
             case, controller, first, begin = group[0][:4]
