@@ -20,8 +20,10 @@ time, instead of writing the equations a second time:
 
 The batch integrator built on it is `jaxadapt.engine`.
 
-Exact up to rounding order: 0 * x is dropped (so a non-finite x times a known zero
-gives 0, not NaN); everything else is the same arithmetic, summed in index order.
+Exact up to rounding: 0 * x is dropped (so a non-finite x times a known zero gives 0,
+not NaN); the sine or cosine of a sum of two angles whose own sines or cosines are
+taken too comes from the angle-sum identity (`_angle_sums`: fewer libm calls);
+everything else is the same arithmetic, summed in index order.
 
 **Supported primitives:** elementwise arithmetic and comparisons, `dot_general`,
 `reduce_sum/max/min`, broadcasts, reshapes, slices (static), transposes, `rev`,
@@ -469,9 +471,55 @@ def _unbatched(entries: np.ndarray, dtype) -> jax.Array:
     return jnp.stack(flat).reshape(entries.shape) if flat else jnp.zeros(entries.shape, dtype)
 
 
+def _angle_sums(jaxpr: jcore.Jaxpr) -> dict:
+    """The sines and cosines of a sum or difference of two variables whose own sine or
+    cosine the jaxpr takes as well: {id of the sin/cos equation: the add/sub equation}.
+
+    By the angle-sum identity they cost no libm call of their own, since XLA computes
+    the sine and cosine of one argument in one `sincos`: the arm's sin q1, sin(q1 + q2)
+    and sin q2, cos q2 become two `sincos` instead of three calls (libm is 14-20 % of a
+    sweep's time, docs/sweeps.md)."""
+    trig = {e.invars[0] for e in jaxpr.eqns if e.primitive.name in ("sin", "cos")}
+    sums = {
+        e.outvars[0]: e
+        for e in jaxpr.eqns
+        if e.primitive.name in ("add", "sub")
+        and all(isinstance(v, jcore.Var) and v in trig and v.aval.shape == e.outvars[0].aval.shape for v in e.invars)
+    }
+    # a term that is such a sum itself would be a libm call of its own: left as it is
+    sums = {v: e for v, e in sums.items() if not any(u in sums for u in e.invars)}
+    return {
+        id(e): sums[e.invars[0]]
+        for e in jaxpr.eqns
+        if e.primitive.name in ("sin", "cos")
+        and e.invars[0] in sums
+        and np.issubdtype(e.outvars[0].aval.dtype, np.floating)
+    }
+
+
+def _angle_sum(eqn, total, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """sin or cos (`eqn`) of a + b or a - b (`total`), entry by entry:
+    sin(a +- b) = sin a cos b +- cos a sin b, cos(a +- b) = cos a cos b -+ sin a sin b."""
+    dtype = eqn.outvars[0].aval.dtype
+
+    def op(prim, *xs):
+        return _apply(prim, eqn.params if prim in (lax.sin_p, lax.cos_p) else {}, xs, (dtype,) * len(xs), dtype)
+
+    sine, plus = eqn.primitive.name == "sin", total.primitive.name == "add"
+    out = _obj(a.shape)
+    for idx in np.ndindex(a.shape):
+        sa, ca, sb, cb = (op(f, v) for v in (a[idx], b[idx]) for f in (lax.sin_p, lax.cos_p))
+        first, second = (
+            (op(lax.mul_p, sa, cb), op(lax.mul_p, ca, sb)) if sine else (op(lax.mul_p, ca, cb), op(lax.mul_p, sa, sb))
+        )
+        out[idx] = op(lax.add_p if plus == sine else lax.sub_p, first, second)
+    return out
+
+
 def evaluate(jaxpr: jcore.Jaxpr, consts: Sequence[np.ndarray], args: Sequence[np.ndarray]) -> list[np.ndarray]:
     """Evaluate `jaxpr` on object arrays of entries (see the module docstring)."""
     env = {}
+    sums = _angle_sums(jaxpr)
 
     def read(v):
         if isinstance(v, jcore.Literal):
@@ -483,7 +531,10 @@ def evaluate(jaxpr: jcore.Jaxpr, consts: Sequence[np.ndarray], args: Sequence[np
     for v, x in zip(jaxpr.invars, args):
         env[v] = x
     for eqn in jaxpr.eqns:
-        outs = _rule(eqn, [read(v) for v in eqn.invars])
+        if (total := sums.get(id(eqn))) is not None:
+            outs = [_angle_sum(eqn, total, *map(read, total.invars))]
+        else:
+            outs = _rule(eqn, [read(v) for v in eqn.invars])
         for v, o in zip(eqn.outvars, outs):
             if not isinstance(v, jcore.DropVar):
                 assert o.shape == tuple(v.aval.shape), (eqn.primitive, o.shape, v.aval.shape)

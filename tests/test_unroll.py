@@ -112,6 +112,38 @@ def test_batch_last_layout_and_unbatched_arguments():
     np.testing.assert_allclose(out["s"], ref["s"], rtol=1e-13)
 
 
+def _trig_of_sums(fn, x) -> int:
+    """sin and cos equations of `fn`'s jaxpr whose argument is an add or sub."""
+    eqns = jax.make_jaxpr(fn)(x).jaxpr.eqns
+    sums = {e.outvars[0] for e in eqns if e.primitive.name in ("add", "sub")}
+    return sum(e.primitive.name in ("sin", "cos") and e.invars[0] in sums for e in eqns)
+
+
+def test_angle_sums_by_the_identity():
+    """A sine or cosine of a sum or difference of two angles whose own sines or cosines
+    are taken too comes from the angle-sum identity (no libm call of its own), to
+    rounding; alone, or of a sum of such a sum, it stays a call."""
+
+    def f(x):
+        a, b = x[0], x[1]
+        return jnp.stack([jnp.sin(a + b), jnp.cos(a - b), jnp.sin(b - a), jnp.cos(b + a), jnp.sin(a), jnp.cos(b)])
+
+    def lone(x):  # no sine or cosine of its terms: nothing to gain
+        return jnp.sin(x[0] + x[1]) * x[2]
+
+    def nested(x):  # s + c: the sine of both terms is taken, but s = a + b is a rewritten sum itself
+        a, b, c = x[0], x[1], x[2]
+        s = a + b
+        return jnp.stack([jnp.sin(s), jnp.sin(a), jnp.cos(b), jnp.cos(s + c), jnp.sin(c)])
+
+    x = jax.random.uniform(jax.random.PRNGKey(5), (3, 64), minval=-20.0, maxval=20.0)
+    for fn, calls_left in ((f, 0), (lone, 1), (nested, 1)):
+        fast = batch_last(fn, (True,), 64)
+        np.testing.assert_allclose(jax.jit(fast)(x), jax.vmap(fn, in_axes=1, out_axes=-1)(x), rtol=0, atol=1e-14)
+        assert _trig_of_sums(fast, x) == calls_left, fn.__name__
+        assert _trig_of_sums(fn, x[:, 0]) == {"f": 4, "lone": 1, "nested": 2}[fn.__name__]
+
+
 @pytest.mark.parametrize(
     "f",
     [
