@@ -326,7 +326,10 @@ def simulate_batch(
             factor = jnp.clip(0.9 * (1 / scaled) ** (1 / order), jnp.where(keep, 1.0, 0.2), jnp.where(keep, 10.0, 0.9))
             dt_next = jnp.minimum(h * factor, h_cap)
         stop = keep & diverged(loop_, y1, integrator)
-        folded = reducer_.update(loop_, acc, t_save, _dense(solver, tprev, h, y, y1, ks, t_save)) if reducing else None
+        # a fusion boundary around the interpolated state: without it XLA inlines the
+        # interpolant into each of the reducer's fusions (a sweep's rollouts took 1.2x longer)
+        saved = lax.optimization_barrier(_dense(solver, tprev, h, y, y1, ks, t_save)) if reducing else None
+        folded = reducer_.update(loop_, acc, t_save, saved) if reducing else None
         return keep, stop, dt_next, folded
 
     # every per-rollout computation runs on rows of width L: the same vector code for
